@@ -1,0 +1,284 @@
+"""Configuration: presets from `configs.yaml`, dotted overrides, validation.
+
+A config is a tree of plain values (bool, int, float, str, list). It is read
+with attribute access (`config.rssm.deter`) and is immutable; `update` returns
+a new config. Every key and every value's type is fixed by the `defaults`
+block, so a typo or a wrong type fails before any work starts.
+
+Override keys are dotted paths (`rssm.deter`) or regular expressions over
+dotted paths that must match a whole path (`.*\\.units`).
+"""
+
+from __future__ import annotations
+
+import difflib
+import pathlib
+import re
+from typing import Any, Iterable, Mapping
+
+import yaml
+
+PRESETS_FILE = pathlib.Path(__file__).with_name("configs.yaml")
+
+
+class ConfigError(ValueError):
+    """A preset, key or value that the defaults do not accept."""
+
+
+def load_yaml(path: str | pathlib.Path) -> dict:
+    """Reads a YAML mapping with the safe loader."""
+    with open(path) as file:
+        data = yaml.safe_load(file)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} does not hold a mapping of config values")
+    return data
+
+
+def presets(path: str | pathlib.Path = PRESETS_FILE) -> dict[str, dict]:
+    """All blocks of the presets file, `defaults` included."""
+    return load_yaml(path)
+
+
+def flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
+    """{'a': {'b': 1}} -> {'a.b': 1}. Keys containing dots stay as written."""
+    flat = {}
+    for key, value in tree.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(flatten(value, path + "."))
+        else:
+            flat[path] = value
+    return flat
+
+
+def unflatten(flat: Mapping[str, Any]) -> dict:
+    tree: dict = {}
+    for path, value in flat.items():
+        node = tree
+        *parents, leaf = path.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return tree
+
+
+def _type_name(value: Any) -> str:
+    return type(value).__name__
+
+
+def coerce(key: str, value: Any, default: Any) -> Any:
+    """Converts `value` to the type of `default`, or raises ConfigError."""
+    def fail():
+        raise ConfigError(
+            f"config key '{key}' expects {_type_name(default)} like {default!r}, "
+            f"got {_type_name(value)} {value!r}")
+
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        fail()
+    if isinstance(default, int):
+        if isinstance(value, bool):
+            fail()
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)  # 1e6 written as a float
+        if isinstance(value, str):
+            try:
+                number = float(value)
+            except ValueError:
+                fail()
+            if number.is_integer():
+                return int(number)
+        fail()
+    if isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)  # YAML 1.1 reads '1e-4' as a string
+            except ValueError:
+                fail()
+        fail()
+    if isinstance(default, str):
+        if isinstance(value, str):
+            return value
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)  # e.g. `--precision 32` where the default is str
+        fail()
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple)):
+            value = [value]
+        if default:
+            return [coerce(f"{key}[{i}]", item, default[0]) for i, item in enumerate(value)]
+        return list(value)
+    raise ConfigError(f"config key '{key}' has an unsupported default {default!r}")
+
+
+class Config:
+    """An immutable tree of config values with attribute and item access."""
+
+    def __init__(self, tree: Mapping | None = None, **values):
+        flat = flatten(dict(tree or {}, **values))
+        object.__setattr__(self, "_flat", flat)
+
+    # --- access -----------------------------------------------------------
+    @property
+    def flat(self) -> dict[str, Any]:
+        return dict(self._flat)
+
+    def to_dict(self) -> dict:
+        return unflatten(self._flat)
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return self[name]
+
+    def __getitem__(self, name: str) -> Any:
+        if name in self._flat:
+            value = self._flat[name]
+            return list(value) if isinstance(value, list) else value
+        prefix = name + "."
+        sub = {k[len(prefix):]: v for k, v in self._flat.items() if k.startswith(prefix)}
+        if not sub:
+            raise KeyError(f"no config key '{name}'")
+        return Config(unflatten(sub))
+
+    def get(self, name: str, default: Any = None) -> Any:
+        try:
+            return self[name]
+        except KeyError:
+            return default
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._flat or any(k.startswith(name + ".") for k in self._flat)
+
+    def keys(self) -> list[str]:
+        return list(dict.fromkeys(k.split(".")[0] for k in self._flat))
+
+    def items(self):
+        return [(k, self[k]) for k in self.keys()]
+
+    def __iter__(self):
+        return iter(self.keys())
+
+    def __setattr__(self, name, value):
+        raise AttributeError("Config is immutable; use config.update({...})")
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Config) and self._flat == other._flat
+
+    def __repr__(self) -> str:
+        return f"Config({self.to_dict()!r})"
+
+    # --- changes ----------------------------------------------------------
+    def update(self, updates: Mapping, source: str = "override") -> "Config":
+        """Returns a copy with `updates` applied (nested, dotted or regex keys)."""
+        flat = dict(self._flat)
+        for key, value in flatten(updates).items():
+            for path in self._resolve(key, source):
+                flat[path] = coerce(path, value, self._flat[path])
+        new = Config()
+        object.__setattr__(new, "_flat", flat)
+        return new
+
+    def _resolve(self, key: str, source: str) -> list[str]:
+        if key in self._flat:
+            return [key]
+        try:
+            pattern = re.compile(key)
+        except re.error:
+            pattern = None
+        matches = [p for p in self._flat if pattern and pattern.fullmatch(p)]
+        if matches:
+            return matches
+        if any(p.startswith(key + ".") for p in self._flat):
+            raise ConfigError(f"{source}: '{key}' is a group of keys, not a value")
+        near = difflib.get_close_matches(key, list(self._flat), n=5, cutoff=0.5)
+        hint = f"; did you mean {', '.join(near)}?" if near else ""
+        raise ConfigError(f"{source}: unknown config key '{key}'{hint}")
+
+    def diff(self, other: "Config") -> dict[str, tuple[Any, Any]]:
+        """{path: (mine, theirs)} for every value that differs."""
+        return {k: (v, other._flat.get(k)) for k, v in self._flat.items()
+                if other._flat.get(k) != v}
+
+    # --- files ------------------------------------------------------------
+    def save(self, path: str | pathlib.Path) -> None:
+        from director.checkpoint import atomic_write_bytes
+        text = yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
+        atomic_write_bytes(path, text.encode())
+
+    @classmethod
+    def load(cls, path: str | pathlib.Path) -> "Config":
+        """Reads a saved config and validates it against the current defaults."""
+        data = load_yaml(path)
+        return defaults().update(data, source=str(path))
+
+
+def defaults() -> Config:
+    return Config(presets()["defaults"])
+
+
+def build(names: Iterable[str] = (), overrides: Mapping | None = None) -> Config:
+    """Defaults, then each named preset in order, then the overrides."""
+    blocks = presets()
+    config = Config(blocks["defaults"])
+    for name in names:
+        if name not in blocks or name == "defaults":
+            known = ", ".join(k for k in blocks if k != "defaults")
+            raise ConfigError(f"unknown preset '{name}'; known: {known}")
+        config = config.update(blocks[name], source=f"preset '{name}'")
+    if overrides:
+        config = config.update(overrides)
+    return config
+
+
+def parse_value(text: str) -> Any:
+    """Reads one command-line token as YAML (numbers, bools, lists)."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def parse_overrides(argv: list[str], aliases: Mapping[str, str] | None = None
+                    ) -> tuple[list[str], dict[str, Any]]:
+    """`--configs a b --rssm.deter 512 --.*\\.units 64` -> (['a', 'b'], {...}).
+
+    Each `--key` takes the tokens up to the next `--key`; several tokens form a
+    list. `aliases` maps short flags to config keys (e.g. steps -> train.steps).
+    """
+    aliases = aliases or {}
+    names: list[str] = []
+    overrides: dict[str, Any] = {}
+    key = None
+    values: dict[str, list[str]] = {}
+    for token in argv:
+        if token.startswith("--") and len(token) > 2:
+            key = token[2:]
+            if "=" in key:
+                key, value = key.split("=", 1)
+                values.setdefault(key, []).append(value)
+            else:
+                values.setdefault(key, [])
+            continue
+        if key is None:
+            raise ConfigError(f"unexpected argument '{token}'; expected --key value")
+        values[key].append(token)
+    for key, tokens in values.items():
+        if key == "configs":
+            names.extend(tokens)
+            continue
+        if not tokens:
+            raise ConfigError(f"--{key} needs a value")
+        parsed = [parse_value(t) for t in tokens]
+        value = parsed[0] if len(parsed) == 1 else parsed
+        if isinstance(value, str) and len(tokens) == 1:
+            value = tokens[0]  # keep strings exactly as typed (regexes, paths)
+        overrides[aliases.get(key, key)] = value
+    return names, overrides

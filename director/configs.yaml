@@ -1,0 +1,233 @@
+# Configuration of director.
+#
+# `defaults` holds every value of the reference implementation (spec §0, the
+# paper's Table F.1). Presets below are applied in the order given on the
+# command line (`--configs a b`), then `--key.sub value` overrides. Keys inside
+# a preset may be regular expressions over dotted paths (`.*\.units: 64`);
+# every key must exist in `defaults` and every value must have its type.
+# docs/configs.md explains the keys that differ from the reference.
+
+defaults:
+  task: pinpad_three
+  agent: director            # director | dreamer | random
+  logdir: ''                 # '' -> ./logdir/<agent>_<task>
+  seed: 0
+  device: auto               # auto | cpu | cuda | cuda:N
+  precision: '32'            # '32' | bf16 (autocast, on CPU too)
+  threads: 0                 # torch threads; 0 = 1 when env workers run in processes, else torch's default
+  compile: false             # torch.compile the train step's networks
+  batch_size: 16
+
+  env:
+    amount: 4
+    parallel: process        # process | none
+    repeat: 1
+    size: [64, 64]
+    camera: -1
+    gray: false
+    length: 0                # 0 = the suite's own episode length
+    discretize: 0
+    lives: false
+    sticky: true
+    episodic: true
+    restart: true            # restart crashed env workers
+    timeout: 120.0           # seconds an env worker may take for one step before it is restarted
+    again: false
+    termination: false
+    weaker: 1.0
+
+  replay:
+    size: 1000000            # capacity in env steps
+    chunk: 64                # T
+    prio_starts: 0.0
+    prio_ends: 1.0
+
+  train:
+    steps: 100000000         # total env steps, summed over envs
+    train_every: 16
+    train_steps: 1
+    train_fill: 10000
+    eval_fill: 10000
+    pretrain: 1
+    log_every: 10000
+    eval_every: 30000        # video and checkpoint period
+    expl_until: 0
+    keep_checkpoints: 3
+    max_nonfinite: 10        # consecutive non-finite losses before training stops
+    log_keys_video: [image]
+    log_keys_sum: '^$'
+    log_keys_mean: '^$'
+    log_keys_max: '^$'
+
+  # World model (spec §1).
+  rssm: {units: 1024, deter: 1024, stoch: 32, classes: 32, act: elu, norm: layer, initial: learned2, unimix: 0.0}
+  encoder: {cnn_keys: '.*', mlp_keys: '.*', cnn_depth: 64, cnn_kernels: [4, 4, 4, 4], mlp_layers: 4, mlp_units: 512, act: elu, norm: layer}
+  decoder: {cnn_keys: '.*', mlp_keys: '.*', cnn_depth: 64, cnn_kernels: [5, 5, 6, 6], mlp_layers: 4, mlp_units: 512, act: elu, norm: layer, image_dist: mse, inputs: [deter, stoch]}
+  reward_head: {layers: 4, units: 512, act: elu, norm: layer, dist: symlog, outscale: 0.1, inputs: [deter, stoch]}
+  cont_head: {layers: 4, units: 512, act: elu, norm: layer, dist: binary, outscale: 0.1, inputs: [deter, stoch]}
+  loss_scales: {kl: 1.0, image: 1.0, vector: 1.0, reward: 1.0, cont: 1.0}
+  model_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
+  wmkl: {impl: mult, scale: 0.1, target: 3.5, min: 1.0e-5, max: 1.0, vel: 0.1}
+  wmkl_balance: 0.8
+  transform_rewards: 'off'
+
+  # Actor-critic (spec §4), shared by worker, manager and the flat Dreamer.
+  actor: {layers: 4, units: 512, act: elu, norm: layer, minstd: 0.03, maxstd: 1.0, outscale: 0.1, unimix: 0.01, inputs: [deter, stoch]}
+  critic: {layers: 4, units: 512, act: elu, norm: layer, dist: symlog, outscale: 0.1, inputs: [deter, stoch]}
+  actor_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
+  critic_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
+  actor_dist_disc: onehot
+  actor_dist_cont: normal
+  discount: 0.99
+  imag_discount: 0.99
+  imag_horizon: 16
+  return_lambda: 0.95
+  actor_grad_disc: reinforce
+  actor_grad_cont: backprop
+  slow_target: true
+  slow_target_update: 100
+  slow_target_fraction: 1.0
+  actent: {impl: mult, scale: 3.0e-3, target: 0.5, min: 1.0e-5, max: 100.0, vel: 0.1}
+  actent_norm: true
+  actent_perdim: true
+  advnorm: {impl: mean_std, decay: 0.99, max: 1.0e+8}
+  retnorm: {impl: std, decay: 0.999, max: 100.0}
+  scorenorm: {impl: 'off', decay: 0.99, max: 1.0e+8}
+  dreamer_rews: {extr: 1.0, expl: 0.0}   # critics of the flat Dreamer agent
+
+  # Hierarchy (spec §2, §3).
+  env_skill_duration: 8
+  train_skill_duration: 8
+  reset_goal_clock: true     # reference: false (global clock); see docs/configs.md
+  greedy_manager: false      # reference: the manager samples even in eval mode
+  skill_shape: [8, 8]
+  goal_autoencoder: true     # false: the manager emits continuous goals (appendix B)
+  manager_rews: {extr: 1.0, expl: 0.1, goal: 0.0}
+  worker_rews: {extr: 0.0, expl: 0.0, goal: 1.0}
+  worker_inputs: [deter, stoch, goal]
+  worker_report_horizon: 64
+  goal_reward: cosine_max
+  goal_encoder: {layers: 4, units: 512, act: elu, norm: layer, dist: onehot, outscale: 0.1, unimix: 0.0, inputs: [goal]}
+  goal_decoder: {layers: 4, units: 512, act: elu, norm: layer, dist: mse, outscale: 0.1, inputs: [skill]}
+  encdec_kl: {impl: mult, scale: 0.0, target: 10.0, min: 1.0e-5, max: 1.0, vel: 0.1}
+  encdec_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
+  vae_replay: true
+  goal_kl: true
+  expl_rew: adver
+  adver_impl: squared
+  manager_actent: 0.5
+  manager_delta: false
+
+# ---------------------------------------------------------------------------
+# Sizes.
+
+# Trains on a 2-core CPU: deter 256, RSSM units 256, 16x16 latents,
+# every MLP 2x256, CNN depth 16, goal codes 8x8, batch 16, chunk 64, horizon 16.
+small:
+  rssm: {units: 256, deter: 256, stoch: 16, classes: 16}
+  encoder: {cnn_depth: 16, mlp_layers: 2, mlp_units: 256}
+  decoder: {cnn_depth: 16, mlp_layers: 2, mlp_units: 256}
+  '.*\.layers': 2
+  '.*\.units': 256
+  env.amount: 4
+  train.train_fill: 5000
+  train.eval_fill: 1000
+  train.log_every: 2000
+  train.eval_every: 10000
+  replay.size: 500000
+
+# Used to compare throughput with other implementations (docs/benchmarks.md).
+bench_medium:
+  task: pinpad_five
+  rssm: {units: 256, deter: 256, stoch: 32, classes: 32}
+  encoder: {cnn_depth: 32, mlp_layers: 2, mlp_units: 256}
+  decoder: {cnn_depth: 32, mlp_layers: 2, mlp_units: 256}
+  '.*\.layers': 2
+  '.*\.units': 256
+  batch_size: 16
+  replay.chunk: 64
+  imag_horizon: 16
+  train.train_every: 16
+  env.amount: 4
+  encoder.cnn_keys: 'image'
+  encoder.mlp_keys: '$^'
+  decoder.cnn_keys: 'image'
+  decoder.mlp_keys: '$^'
+
+# Tiny, for tests (spec §7.4; deter stays 1024 as in the reference).
+debug:
+  env: {length: 100, restart: false, amount: 2, parallel: none}
+  train: {eval_every: 300, log_every: 300, train_fill: 100, eval_fill: 100, train_every: 30, train_steps: 1}
+  batch_size: 8
+  replay: {size: 500, chunk: 12}
+  encoder.cnn_depth: 16
+  decoder.cnn_depth: 16
+  rssm: {units: 64, stoch: 8, classes: 8}
+  '.*\.layers': 2
+  '.*\.units': 64
+  '.*\.wd': 0.0
+
+# ---------------------------------------------------------------------------
+# Suites (spec §7.4).
+
+pinpad:
+  task: pinpad_five
+  encoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  decoder: {cnn_keys: 'image', mlp_keys: '$^'}
+
+loconav:
+  task: loconav_ant_maze_m
+  encoder: {cnn_keys: 'image', mlp_keys: '.*(joints|sensors|actuator|effectors|appendages|bodies|height|zaxis).*'}
+  decoder: {cnn_keys: 'image', mlp_keys: '.*(joints|sensors|actuator|effectors|appendages|bodies|height|zaxis).*'}
+  train.log_keys_max: '^log_.*'
+
+dmc_vision:
+  task: dmc_walker_walk
+  encoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  decoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  env.repeat: 1
+
+dmc_proprio:
+  task: dmc_walker_walk
+  encoder: {cnn_keys: '$^', mlp_keys: '.*'}
+  decoder: {cnn_keys: '$^', mlp_keys: '.*'}
+  env.repeat: 1
+
+atari:
+  task: atari_pong
+  encoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  decoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  env: {gray: true, repeat: 4}
+  train.steps: 50000000
+
+crafter:
+  task: crafter_reward
+  encoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  decoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  train.log_keys_max: '^log_achievement_.*'
+  train.log_keys_sum: '^log_reward$'
+
+dmlab:
+  task: dmlab_rooms_collect_good_objects_train
+  encoder: {cnn_keys: 'image', mlp_keys: 'reward'}
+  decoder: {cnn_keys: 'image', mlp_keys: '$^'}
+  env.repeat: 4
+  train.steps: 50000000
+
+# ---------------------------------------------------------------------------
+# Ablations (appendix B, C, D and A's "worker task reward").
+
+no_goal_ae:
+  goal_autoencoder: false
+
+goal_reward_cosine_max: {goal_reward: cosine_max}
+goal_reward_inner: {goal_reward: dot}
+goal_reward_inner_normed: {goal_reward: normed_inner}
+goal_reward_l2: {goal_reward: norm}
+
+expl_manager: {manager_rews.expl: 0.1, worker_rews.expl: 0.0}
+expl_worker: {manager_rews.expl: 0.0, worker_rews.expl: 0.1}
+expl_both: {manager_rews.expl: 0.1, worker_rews.expl: 0.1}
+expl_none: {manager_rews.expl: 0.0, worker_rews.expl: 0.0}
+
+worker_task_reward: {worker_rews.extr: 1.0}

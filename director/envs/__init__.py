@@ -1,0 +1,95 @@
+"""Environment registry: `make_env(name, **options)` for every suite.
+
+Each suite lives in its own module and is imported only when one of its tasks
+is made, so a missing optional dependency fails with the extra to install
+instead of an ImportError at import time.
+
+Every env speaks the Gymnasium API with a Dict observation space (`image`:
+uint8 HxWxC, plus float32 vector keys) and a Discrete or Box action space.
+`terminated` is the spec's `is_terminal`; `terminated or truncated` is
+`is_last`. Values an env wants logged per episode go into `info` under keys
+starting with `log_` (scalars).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import importlib.util
+import re
+from typing import Any, Callable
+
+import gymnasium as gym
+
+
+class EnvError(ValueError):
+    """An unknown task, a bad option, or a missing optional dependency."""
+
+
+# Options that the config's `env` block passes on to the suites; each suite
+# reads the ones it understands.
+ENV_OPTIONS = frozenset({
+    "size", "repeat", "gray", "camera", "length", "discretize", "lives",
+    "sticky", "episodic", "again", "termination", "weaker", "seed", "mode",
+})
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    name: str
+    pattern: str                     # regex a task name must fully match
+    factory: str                     # "module:function" (task, **options) -> gym.Env
+    tasks: tuple[str, ...]           # the named tasks, for listing
+    extra: str | None = None         # pip extra that installs the dependencies
+    modules: tuple[str, ...] = ()    # modules that must be importable
+    system: str = ""                 # system packages it needs, for the hint
+
+    def missing(self) -> list[str]:
+        return [m for m in self.modules if importlib.util.find_spec(m) is None]
+
+
+SUITES: dict[str, Suite] = {}
+
+
+def register(suite: Suite) -> None:
+    SUITES[suite.name] = suite
+
+
+def known_tasks() -> list[str]:
+    return [task for suite in SUITES.values() for task in suite.tasks]
+
+
+def find_suite(name: str) -> Suite:
+    for suite in SUITES.values():
+        if re.fullmatch(suite.pattern, name):
+            return suite
+    raise EnvError(f"unknown task '{name}'; known: {', '.join(known_tasks())}")
+
+
+def make_env(name: str, **options: Any) -> gym.Env:
+    """Builds the task `name` with the given env options (see ENV_OPTIONS)."""
+    unknown = sorted(set(options) - ENV_OPTIONS)
+    if unknown:
+        raise EnvError(f"unknown env option(s) {unknown}; accepted: {sorted(ENV_OPTIONS)}")
+    suite = find_suite(name)
+    missing = suite.missing()
+    if missing:
+        hint = f" and the system packages: {suite.system}" if suite.system else ""
+        raise EnvError(
+            f"task '{name}' needs {', '.join(missing)}: install the '{suite.extra}' extra "
+            f"with `pip install 'director-rl[{suite.extra}]'`{hint}")
+    module_name, function = suite.factory.split(":")
+    factory: Callable[..., gym.Env] = getattr(importlib.import_module(module_name), function)
+    env = factory(name, **options)
+    length = options.get("length", 0)
+    if length:
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=int(length))
+    return env
+
+
+register(Suite(
+    name="pinpad",
+    pattern=r"pinpad_(three|four|five|six|seven|eight)",
+    factory="director.envs.pinpad:make",
+    tasks=tuple(f"pinpad_{n}" for n in ("three", "four", "five", "six", "seven", "eight")),
+))
