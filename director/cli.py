@@ -1,0 +1,134 @@
+"""Command line: `director train | envs` (and more as they land).
+
+    director train [--configs a b] [--key.sub value ...]
+    director envs [REGEX]
+
+Every `--key value` of `train` is a config override (see director/configs.yaml);
+`--steps N` is short for `--train.steps N`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import re
+import sys
+
+from director import config as cfg
+
+DEFAULT_PRESETS = ("pinpad", "small")
+ALIASES = {"steps": "train.steps"}
+PRECISIONS = ("32", "bf16")
+
+
+def check_values(config: cfg.Config) -> None:
+    """Checks values whose accepted set the defaults' types cannot express."""
+    from director.agent import AGENTS
+    from director.envs import find_suite
+
+    def need(ok: bool, key: str, accepted: str):
+        if not ok:
+            raise cfg.ConfigError(f"config value {key}={config[key]!r} is not accepted; accepted: {accepted}")
+
+    need(config.agent in AGENTS, "agent", ", ".join(AGENTS))
+    need(config.precision in PRECISIONS, "precision", ", ".join(PRECISIONS))
+    need(re.fullmatch(r"auto|cpu|cuda(:\d+)?", config.device) is not None, "device", "auto, cpu, cuda, cuda:N")
+    need(config.env.parallel in ("process", "none"), "env.parallel", "process, none")
+    need(config.env.amount >= 1, "env.amount", "an integer >= 1")
+    need(config.batch_size >= 1, "batch_size", "an integer >= 1")
+    need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")
+    find_suite(config.task)  # raises with the known tasks
+
+
+def resolve_run(argv: list[str]) -> tuple[cfg.Config, pathlib.Path]:
+    """The config of a run and its logdir; an existing logdir's saved config wins.
+
+    On an existing logdir the saved config is the base; presets and overrides
+    given on this command line are applied on top and each change is reported.
+    """
+    names, overrides = cfg.parse_overrides(argv, ALIASES)
+    requested = cfg.build(names or DEFAULT_PRESETS, overrides)
+    logdir = pathlib.Path(requested.logdir or f"logdir/{requested.agent}_{requested.task}")
+    saved_path = logdir / "config.yaml"
+    if saved_path.exists():
+        saved = cfg.Config.load(saved_path)
+        config = saved
+        blocks = cfg.presets()
+        for name in names:
+            config = config.update(blocks[name], source=f"preset '{name}'")
+        config = config.update(overrides)
+        config = config.update({"logdir": str(logdir)})
+        changes = saved.diff(config)
+        print(f"[config] continuing the run in {logdir} with its saved config")
+        for key, (old, new) in changes.items():
+            print(f"[config] {key}: {old!r} -> {new!r} (changed by this command line)")
+    else:
+        config = requested.update({"logdir": str(logdir)})
+    check_values(config)
+    return config, logdir
+
+
+def cmd_train(argv: list[str]) -> int:
+    config, logdir = resolve_run(argv)
+    config.save(logdir / "config.yaml")
+    from director.run.train import train
+    print(f"[train] agent {config.agent}, task {config.task}, logdir {logdir}")
+    train(config, logdir)
+    return 0
+
+
+def cmd_envs(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="director envs", description="List tasks and their spaces.")
+    parser.add_argument("pattern", nargs="?", default=".*", help="regex over task names")
+    parser.add_argument("--no-spaces", action="store_true", help="only list names (no env is built)")
+    args = parser.parse_args(argv)
+    from director.envs import SUITES, make_env
+    pattern = re.compile(args.pattern)
+    for suite in SUITES.values():
+        tasks = [t for t in suite.tasks if pattern.search(t)]
+        if not tasks:
+            continue
+        missing = suite.missing()
+        status = "installed" if not missing else (
+            f"not installed: pip install 'director-rl[{suite.extra}]'"
+            + (f" (system packages: {suite.system})" if suite.system else ""))
+        print(f"{suite.name} ({status})")
+        for task in tasks:
+            if missing or args.no_spaces:
+                print(f"  {task}")
+                continue
+            try:
+                env = make_env(task)
+                obs = ", ".join(f"{k} {v.dtype}{list(v.shape)}" for k, v in env.observation_space.items())
+                print(f"  {task:32s} obs: {obs} | action: {env.action_space}")
+                env.close()
+            except Exception as error:  # a broken install should not hide the other tasks
+                print(f"  {task:32s} cannot be built: {type(error).__name__}: {error}")
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "envs": cmd_envs}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"unknown command '{argv[0]}'; known: {', '.join(COMMANDS)}", file=sys.stderr)
+        print(__doc__.strip())
+        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    try:
+        return COMMANDS[argv[0]](argv[1:])
+    except (cfg.ConfigError, ValueError) as error:
+        from director.envs import EnvError
+        if isinstance(error, (cfg.ConfigError, EnvError)):
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        raise
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

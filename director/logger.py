@@ -1,0 +1,227 @@
+"""One `log(step, metrics)` call feeds the terminal, metrics.jsonl and TensorBoard.
+
+Scalars (numbers, 0-d arrays and tensors) go everywhere; videos ([T, H, W, C]
+uint8 or float in [0, 1]) go to TensorBoard as animated GIFs and to
+`logdir/videos/<name>_<step>.mp4`; images ([H, W, C]) go to TensorBoard.
+`metrics.jsonl` holds one JSON object per call: `step` plus the scalar names
+and values.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Any, Mapping
+
+import numpy as np
+
+from director.checkpoint import StorageError, atomic_write_bytes
+
+
+def to_scalar(value: Any) -> float | None:
+    """A float for scalar-like values, else None."""
+    if hasattr(value, "detach"):
+        value = value.detach()
+        if value.numel() != 1:
+            return None
+        return float(value.float().cpu().item())
+    if isinstance(value, (bool, int, float, np.number, np.bool_)):
+        return float(value)
+    if isinstance(value, np.ndarray) and value.size == 1:
+        return float(value.reshape(()))
+    return None
+
+
+def to_uint8(frames: np.ndarray) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8:
+        frames = (np.clip(frames, 0, 1) * 255).astype(np.uint8)
+    if frames.shape[-1] == 1:
+        frames = np.repeat(frames, 3, -1)
+    return frames
+
+
+def encode_gif(frames: np.ndarray, fps: int = 20) -> bytes:
+    import imageio.v3 as iio
+    return iio.imwrite("<bytes>", to_uint8(frames), extension=".gif", duration=1000 / fps, loop=0)
+
+
+def write_mp4(path: str | pathlib.Path, frames: np.ndarray, fps: int = 20) -> None:
+    """Writes an H.264 MP4 atomically (frames [T, H, W, C])."""
+    import imageio.v3 as iio
+    frames = to_uint8(frames)
+    # H.264 wants even sizes; pad by repeating the edge.
+    pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
+    if pad_h or pad_w:
+        frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+    data = iio.imwrite("<bytes>", frames, extension=".mp4", fps=fps, codec="libx264",
+                       macro_block_size=1)
+    atomic_write_bytes(path, data)
+
+
+class TerminalOutput:
+    """A compact progress line per log call: env steps, steps/s, recent score."""
+
+    def __init__(self, total_steps: int | None = None, stream=None):
+        self.total = total_steps
+        self.stream = stream or sys.stdout
+        self._last: tuple[float, int] | None = None
+
+    def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
+        now = time.time()
+        rate = None
+        if self._last and step > self._last[1]:
+            rate = (step - self._last[1]) / max(now - self._last[0], 1e-9)
+        self._last = (now, step)
+        parts = [f"step {step:,}" + (f"/{self.total:,}" if self.total else "")]
+        if rate is not None:
+            parts.append(f"{rate:,.0f} steps/s")
+        for key in ("episode/score", "episode/length", "train/model_loss", "fps"):
+            if key in scalars and math.isfinite(scalars[key]):
+                parts.append(f"{key.split('/')[-1]} {scalars[key]:.4g}")
+        extra = len(scalars) - sum(1 for k in ("episode/score", "episode/length",
+                                                "train/model_loss", "fps") if k in scalars)
+        if extra > 0:
+            parts.append(f"(+{extra} metrics)")
+        print(" | ".join(parts), file=self.stream, flush=True)
+
+
+class JSONLOutput:
+    """Appends one JSON line per call to `metrics.jsonl`."""
+
+    def __init__(self, logdir: pathlib.Path):
+        self.path = logdir / "metrics.jsonl"
+
+    def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
+        record = {"step": int(step)}
+        record.update({k: (v if math.isfinite(v) else None) for k, v in scalars.items()})
+        try:
+            with open(self.path, "a") as file:
+                file.write(json.dumps(record) + "\n")
+                file.flush()
+        except OSError as error:
+            raise StorageError(error.errno, f"cannot append to {self.path}: {error.strerror}") from error
+
+    def truncate_after(self, step: int) -> int:
+        """Drops records with step > `step` (after resuming from a checkpoint); returns how many."""
+        if not self.path.exists():
+            return 0
+        kept, dropped = [], 0
+        for line in self.path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                dropped += 1  # a line cut by a crash
+                continue
+            if record.get("step", 0) > step:
+                dropped += 1
+            else:
+                kept.append(line)
+        if dropped:
+            atomic_write_bytes(self.path, "".join(line + "\n" for line in kept).encode())
+        return dropped
+
+
+class TensorBoardOutput:
+    def __init__(self, logdir: pathlib.Path):
+        from torch.utils.tensorboard import SummaryWriter
+        self.writer = SummaryWriter(str(logdir), max_queue=1000, flush_secs=30)
+
+    def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
+        for key, value in scalars.items():
+            if math.isfinite(value):
+                self.writer.add_scalar(key, value, step)
+
+    def video(self, step: int, name: str, frames: np.ndarray, fps: int = 20) -> None:
+        # add_video needs moviepy 1.x and silently writes nothing with 2.x, so
+        # the GIF summary is built here (TensorBoard shows it in the Images tab).
+        from tensorboard.compat.proto.summary_pb2 import Summary
+        frames = to_uint8(frames)
+        image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
+                              encoded_image_string=encode_gif(frames, fps))
+        self.writer._get_file_writer().add_summary(
+            Summary(value=[Summary.Value(tag=name, image=image)]), step)
+
+    def image(self, step: int, name: str, image: np.ndarray) -> None:
+        self.writer.add_image(name, to_uint8(image), step, dataformats="HWC")
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class Logger:
+    """Routes metrics to the terminal, metrics.jsonl, TensorBoard and video files."""
+
+    def __init__(self, logdir: str | pathlib.Path, total_steps: int | None = None,
+                 terminal: bool = True, tensorboard: bool = True, videos: bool = True, fps: int = 20):
+        self.logdir = pathlib.Path(logdir)
+        try:
+            self.logdir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise StorageError(error.errno, f"cannot create logdir {self.logdir}: {error.strerror}") from error
+        self.jsonl = JSONLOutput(self.logdir)
+        self.terminal = TerminalOutput(total_steps) if terminal else None
+        self.tensorboard = TensorBoardOutput(self.logdir) if tensorboard else None
+        self.videos = videos
+        self.fps = fps
+
+    def log(self, step: int, metrics: Mapping[str, Any]) -> None:
+        scalars: dict[str, float] = {}
+        for key, value in metrics.items():
+            scalar = to_scalar(value)
+            if scalar is not None:
+                scalars[key] = scalar
+                continue
+            array = value.detach().cpu().numpy() if hasattr(value, "detach") else np.asarray(value)
+            if array.ndim == 4:
+                self.video(step, key, array)
+            elif array.ndim == 3:
+                if self.tensorboard:
+                    self.tensorboard.image(step, key, array)
+        self.jsonl(step, scalars)
+        if self.tensorboard:
+            self.tensorboard(step, scalars)
+        if self.terminal:
+            self.terminal(step, scalars)
+
+    def video(self, step: int, name: str, frames: np.ndarray) -> None:
+        if self.tensorboard:
+            self.tensorboard.video(step, name, frames, self.fps)
+        if self.videos:
+            safe = name.replace("/", "_")
+            write_mp4(self.logdir / "videos" / f"{safe}_{step:012d}.mp4", frames, self.fps)
+
+    def write_png(self, name: str, image: np.ndarray) -> pathlib.Path:
+        path = self.logdir / name
+        atomic_write_bytes(path, encode_png(image))
+        return path
+
+    def flush(self) -> None:
+        if self.tensorboard:
+            self.tensorboard.flush()
+
+    def close(self) -> None:
+        if self.tensorboard:
+            self.tensorboard.close()
+
+
+def read_metrics(path: str | pathlib.Path) -> list[dict]:
+    """All records of a metrics.jsonl (skipping a line a crash cut short)."""
+    records = []
+    for line in pathlib.Path(path).read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    import imageio.v3 as iio
+    return iio.imwrite("<bytes>", to_uint8(image), extension=".png")

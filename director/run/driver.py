@@ -1,0 +1,307 @@
+"""Vectorised acting: steps N environments and emits per-env transitions.
+
+Transition layout (spec §6): the transition stored for env i at a step holds
+the observation x_t together with the action that produced it (a_{t-1}), plus
+`reward`, `is_first`, `is_last`, `is_terminal` and the env's `log_*` values.
+At start, and whenever an env's last observation was `is_last`, the env is
+reset instead of stepped: its transition carries `is_first=True`, reward 0 and
+an all-zero action.
+
+Envs run in worker processes (`parallel=True`) or in this process. A worker
+that crashes or does not answer within `timeout` seconds is restarted; the
+episode it was in is dropped (the restart is emitted as a reset transition, so
+the replay discards the unfinished episode) and counted in `stats()`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+
+Transition = dict[str, Any]
+Policy = Callable[[dict[str, np.ndarray], Any], tuple[np.ndarray, Any]]
+
+
+class ActionSpace:
+    """The agent's view of an env action space: one-hot vectors or [-1, 1] boxes."""
+
+    def __init__(self, space: gym.Space):
+        if isinstance(space, gym.spaces.Discrete):
+            self.discrete, self.shape = True, (int(space.n),)
+        elif isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+            self.discrete, self.shape = False, tuple(space.shape)
+        else:
+            raise ValueError(f"unsupported action space {space}; accepted: Discrete, 1-D Box")
+        self.space = space
+
+    def to_env(self, action: np.ndarray) -> Any:
+        """One agent action [A] -> what env.step takes."""
+        if self.discrete:
+            return int(np.argmax(action))
+        return np.asarray(action, dtype=self.space.dtype)
+
+    def zeros(self, n: int) -> np.ndarray:
+        return np.zeros((n, *self.shape), np.float32)
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Uniformly random agent actions [n, A]."""
+        if self.discrete:
+            return np.eye(self.shape[0], dtype=np.float32)[rng.integers(0, self.shape[0], n)]
+        return rng.uniform(-1, 1, (n, *self.shape)).astype(np.float32)
+
+
+def observation(obs: dict, reward: float, first: bool, last: bool, terminal: bool,
+                info: dict | None = None) -> Transition:
+    """A Gymnasium step result as the transition dict of spec §6 (without the action)."""
+    out = {key: np.asarray(value) for key, value in obs.items()}
+    out["reward"] = np.float32(reward)
+    out["is_first"] = np.bool_(first)
+    out["is_last"] = np.bool_(last)
+    out["is_terminal"] = np.bool_(terminal)
+    for key, value in (info or {}).items():
+        if key.startswith("log_"):
+            out[key] = np.float32(value)
+    return out
+
+
+class EnvRunner:
+    """One env in this process, speaking in transitions."""
+
+    def __init__(self, make: Callable[[], gym.Env], seed: int | None):
+        self.env = make()
+        self.seed = seed
+
+    def reset(self) -> Transition:
+        obs, info = self.env.reset(seed=self.seed)
+        self.seed = None  # later resets continue the env's own RNG stream
+        return observation(obs, 0.0, True, False, False, info)
+
+    def step(self, action: Any) -> Transition:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return observation(obs, reward, False, terminated or truncated, terminated, info)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _worker(conn, make, seed):
+    try:
+        runner = EnvRunner(make, seed)
+        conn.send(("ready", (runner.env.observation_space, runner.env.action_space)))
+        while True:
+            command, payload = conn.recv()
+            if command == "close":
+                runner.close()
+                break
+            result = runner.reset() if command == "reset" else runner.step(payload)
+            conn.send(("ok", result))
+    except (KeyboardInterrupt, EOFError):
+        pass
+    except Exception:  # the parent restarts us and reports this text
+        try:
+            conn.send(("error", traceback.format_exc()))
+        except (BrokenPipeError, OSError):
+            pass
+    finally:
+        conn.close()
+
+
+class EnvCrashed(RuntimeError):
+    pass
+
+
+class ProcessEnv:
+    """One env in a worker process; `send` then `receive` for overlap across envs."""
+
+    def __init__(self, make: Callable[[], gym.Env], seed: int | None, timeout: float, context: str):
+        ctx = mp.get_context(context)
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_worker, args=(child, make, seed), daemon=True)
+        self.process.start()
+        child.close()
+        self.timeout = timeout
+        _, spaces = self._receive(timeout=max(timeout, 120.0))
+        self.observation_space, self.action_space = spaces
+
+    def send(self, command: str, payload: Any = None) -> None:
+        try:
+            self.conn.send((command, payload))
+        except (BrokenPipeError, OSError) as error:
+            raise EnvCrashed(f"env worker pipe broke: {error}") from None
+
+    def receive(self) -> Transition:
+        return self._receive(self.timeout)[1]
+
+    def _receive(self, timeout: float):
+        try:
+            if not self.conn.poll(timeout):
+                raise EnvCrashed(f"env worker did not answer within {timeout:.0f} s")
+            status, payload = self.conn.recv()
+        except (EOFError, OSError, BrokenPipeError):
+            raise EnvCrashed(f"env worker died (exit code {self.process.exitcode})") from None
+        if status == "error":
+            raise EnvCrashed(f"env worker raised:\n{payload}")
+        return status, payload
+
+    def close(self) -> None:
+        try:
+            self.conn.send(("close", None))
+        except (BrokenPipeError, OSError):
+            pass
+        self.process.join(timeout=5)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(timeout=5)
+        self.conn.close()
+
+
+class LocalEnv:
+    """EnvRunner with the ProcessEnv send/receive interface."""
+
+    def __init__(self, make: Callable[[], gym.Env], seed: int | None):
+        self.runner = EnvRunner(make, seed)
+        self.observation_space = self.runner.env.observation_space
+        self.action_space = self.runner.env.action_space
+        self._result: Transition | None = None
+
+    def send(self, command: str, payload: Any = None) -> None:
+        self._result = self.runner.reset() if command == "reset" else self.runner.step(payload)
+
+    def receive(self) -> Transition:
+        result, self._result = self._result, None
+        return result
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+class Driver:
+    """Steps `len(makers)` envs with a batched policy.
+
+    `policy(obs, state) -> (actions [N, A], state)` receives the latest
+    observations of all envs stacked ([N, ...], including `is_first`, so the
+    agent resets its per-env state there). Callbacks registered with
+    `on_step(fn)` get `fn(transition, worker_index)` for each env and step.
+    """
+
+    def __init__(self, makers: list[Callable[[], gym.Env]], parallel: bool = True,
+                 restart: bool = True, timeout: float = 120.0, seed: int = 0,
+                 context: str = "forkserver", max_restarts: int = 100):
+        if not makers:
+            raise ValueError("the driver needs at least one env")
+        self.makers = makers
+        self.parallel = parallel
+        self.restart = restart
+        self.timeout = timeout
+        self.context = context
+        self.seed = seed
+        self.max_restarts = max_restarts
+        self.restarts = 0
+        self.dropped_episodes = 0
+        self.envs = [self._start(i) for i in range(len(makers))]
+        self.obs_space = self.envs[0].observation_space
+        self.act_space = ActionSpace(self.envs[0].action_space)
+        self._callbacks: list[Callable[[Transition, int], None]] = []
+        self._obs: dict[str, np.ndarray] | None = None  # latest observations [N, ...]
+        self.state = None
+
+    def _env_seed(self, index: int) -> int:
+        # spec §6: per-env seed = hash(seed, index), here a fixed mix of both.
+        return int(np.random.SeedSequence([self.seed, index, self.restarts]).generate_state(1)[0])
+
+    def _start(self, index: int):
+        seed = self._env_seed(index)
+        if self.parallel:
+            return ProcessEnv(self.makers[index], seed, self.timeout, self.context)
+        return LocalEnv(self.makers[index], seed)
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def on_step(self, callback: Callable[[Transition, int], None]) -> None:
+        self._callbacks.append(callback)
+
+    def reset(self) -> None:
+        """Forgets the latest observations: the next step resets every env."""
+        self._obs = None
+        self.state = None
+
+    def stats(self) -> dict[str, float]:
+        return {"driver/env_restarts": float(self.restarts),
+                "driver/dropped_episodes": float(self.dropped_episodes)}
+
+    def __call__(self, policy: Policy, steps: int = 0, episodes: int = 0) -> None:
+        """Runs until `steps` vector steps (each steps every env once) or `episodes` finished."""
+        step = episode = 0
+        while (steps and step < steps) or (episodes and episode < episodes):
+            episode += self.step(policy)
+            step += 1
+
+    def step(self, policy: Policy) -> int:
+        """One step of every env; returns how many episodes ended."""
+        n = len(self.envs)
+        if self._obs is None:
+            needs_reset = [True] * n
+            actions = self.act_space.zeros(n)
+        else:
+            needs_reset = [bool(last) for last in self._obs["is_last"]]
+            actions, self.state = policy(self._obs, self.state)
+            actions = np.asarray(actions, np.float32)
+        crashed = set()
+        for i, env in enumerate(self.envs):
+            try:
+                if needs_reset[i]:
+                    env.send("reset")
+                else:
+                    env.send("step", self.act_space.to_env(actions[i]))
+            except EnvCrashed as error:
+                self._restart(i, error)
+                crashed.add(i)
+        transitions = []
+        for i in range(n):
+            transition = None
+            if i not in crashed:
+                try:
+                    transition = self.envs[i].receive()
+                except EnvCrashed as error:
+                    self._restart(i, error)
+            if transition is None:  # a fresh worker: start a new episode
+                needs_reset[i] = True
+                try:
+                    self.envs[i].send("reset")
+                    transition = self.envs[i].receive()
+                except EnvCrashed as error:
+                    raise RuntimeError(f"env {i} crashed again right after a restart: {error}") from None
+            transition["action"] = np.zeros(self.act_space.shape, np.float32) if needs_reset[i] \
+                else actions[i]
+            transitions.append(transition)
+        for i, transition in enumerate(transitions):
+            for callback in self._callbacks:
+                callback(transition, i)
+        self._obs = {key: np.stack([t[key] for t in transitions]) for key in transitions[0]
+                     if not key.startswith("log_")}
+        return int(sum(bool(t["is_last"]) for t in transitions))
+
+    def _restart(self, index: int, error: Exception) -> None:
+        if not (self.parallel and self.restart) or self.restarts >= self.max_restarts:
+            raise RuntimeError(f"env {index} crashed and restarts are off or exhausted: {error}")
+        print(f"[driver] env {index} crashed ({str(error).strip().splitlines()[-1]}); restarting it")
+        self.envs[index].close()
+        self.restarts += 1
+        if self._obs is not None and not self._obs["is_last"][index]:
+            self.dropped_episodes += 1
+        self.envs[index] = self._start(index)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

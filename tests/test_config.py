@@ -1,0 +1,107 @@
+import pytest
+import yaml
+
+from director import config as cfg
+from director.cli import resolve_run
+
+
+def test_defaults_hold_reference_values():
+    c = cfg.defaults()
+    assert c.rssm.deter == 1024 and c.rssm.stoch == 32 and c.rssm.classes == 32
+    assert c.model_opt.lr == 1e-4 and c.model_opt.eps == 1e-6 and c.model_opt.clip == 100.0
+    assert c.imag_horizon == 16 and c.discount == 0.99 and c.return_lambda == 0.95
+    assert c.env_skill_duration == 8 and c.skill_shape == [8, 8]
+    assert c.manager_rews.expl == 0.1 and c.worker_rews.goal == 1.0
+    assert c.replay.chunk == 64 and c.batch_size == 16 and c.train.train_every == 16
+
+
+def test_presets_apply_in_order():
+    a = cfg.build(["debug", "small"])
+    b = cfg.build(["small", "debug"])
+    assert a.rssm.units == 256 and a.batch_size == 8  # small sets units, not batch
+    assert b.rssm.units == 64
+    assert a.rssm.deter == 256 and b.rssm.deter == 256  # debug keeps deter
+
+
+def test_debug_regex_touches_only_matching_keys():
+    c = cfg.build(["debug"])
+    assert c.actor.layers == 2 and c.critic.units == 64 and c.goal_decoder.layers == 2
+    assert c.rssm.units == 64 and c.rssm.deter == 1024
+    assert c.encoder.mlp_layers == 4 and c.encoder.mlp_units == 512  # not `.layers`
+    assert c.model_opt.wd == 0.0 and c.actor_opt.wd == 0.0
+
+
+def test_overrides_dotted_and_regex():
+    names, overrides = cfg.parse_overrides(
+        ["--configs", "pinpad", "small", "--rssm.deter", "512", r"--.*\.units", "128",
+         "--train.log_keys_video", "image", "depth", "--steps", "1e4"], {"steps": "train.steps"})
+    assert names == ["pinpad", "small"]
+    c = cfg.build(names, overrides)
+    assert c.rssm.deter == 512
+    assert c.actor.units == 128 and c.rssm.units == 128 and c.reward_head.units == 128
+    assert c.encoder.mlp_units == 256  # untouched by the regex
+    assert c.train.log_keys_video == ["image", "depth"]
+    assert c.train.steps == 10000 and isinstance(c.train.steps, int)
+
+
+def test_type_errors():
+    with pytest.raises(cfg.ConfigError, match="rssm.deter.*expects int"):
+        cfg.build([], {"rssm.deter": "big"})
+    with pytest.raises(cfg.ConfigError, match="expects bool"):
+        cfg.build([], {"slow_target": 3})
+    with pytest.raises(cfg.ConfigError, match="expects int"):
+        cfg.build([], {"batch_size": 2.5})
+    c = cfg.build([], {"discount": 1, "model_opt.lr": "3e-4"})
+    assert c.discount == 1.0 and isinstance(c.discount, float) and c.model_opt.lr == 3e-4
+
+
+def test_unknown_key_names_nearest():
+    with pytest.raises(cfg.ConfigError, match="unknown config key 'rssm.detr'.*rssm.deter"):
+        cfg.build([], {"rssm.detr": 3})
+    with pytest.raises(cfg.ConfigError, match="unknown preset 'smal'"):
+        cfg.build(["smal"])
+    with pytest.raises(cfg.ConfigError, match="group of keys"):
+        cfg.build([], {"rssm": 3})
+
+
+def test_config_is_immutable_and_update_returns_copy():
+    c = cfg.defaults()
+    with pytest.raises(AttributeError):
+        c.seed = 3
+    d = c.update({"seed": 3})
+    assert c.seed == 0 and d.seed == 3
+    assert c.diff(d) == {"seed": (0, 3)}
+
+
+def test_save_and_load_round_trip(tmp_path):
+    c = cfg.build(["debug"], {"seed": 5, "encoder.mlp_keys": "$^"})
+    c.save(tmp_path / "config.yaml")
+    assert cfg.Config.load(tmp_path / "config.yaml") == c
+    # A saved file with a stale key fails with its name.
+    data = yaml.safe_load((tmp_path / "config.yaml").read_text())
+    data["removed_key"] = 1
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(cfg.ConfigError, match="removed_key"):
+        cfg.Config.load(tmp_path / "bad.yaml")
+
+
+def test_restart_uses_saved_config_and_reports_changes(tmp_path, capsys):
+    logdir = tmp_path / "run"
+    config, path = resolve_run(["--configs", "debug", "--logdir", str(logdir), "--seed", "3"])
+    config.save(path / "config.yaml")
+    capsys.readouterr()
+    # Same logdir, no presets: the saved config (debug, seed 3) is used as it is.
+    again, _ = resolve_run(["--logdir", str(logdir)])
+    assert again == config and again.batch_size == 8
+    # An override on restart changes the saved value and is reported.
+    changed, _ = resolve_run(["--logdir", str(logdir), "--steps", "500"])
+    assert changed.train.steps == 500 and changed.seed == 3
+    assert "train.steps" in capsys.readouterr().out
+
+
+def test_value_checks():
+    with pytest.raises(cfg.ConfigError, match="agent"):
+        resolve_run(["--agent", "dremer", "--logdir", "/nonexistent/x"])
+    from director.envs import EnvError
+    with pytest.raises(EnvError, match="unknown task 'pinpd_three'; known: pinpad_three"):
+        resolve_run(["--task", "pinpd_three", "--logdir", "/nonexistent/x"])
