@@ -14,7 +14,8 @@ from __future__ import annotations
 import difflib
 import pathlib
 import re
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import yaml
 
@@ -176,7 +177,7 @@ class Config:
         return f"Config({self.to_dict()!r})"
 
     # --- changes ----------------------------------------------------------
-    def update(self, updates: Mapping, source: str = "override") -> "Config":
+    def update(self, updates: Mapping, source: str = "override") -> Config:
         """Returns a copy with `updates` applied (nested, dotted or regex keys)."""
         flat = dict(self._flat)
         for key, value in flatten(updates).items():
@@ -202,7 +203,7 @@ class Config:
         hint = f"; did you mean {', '.join(near)}?" if near else ""
         raise ConfigError(f"{source}: unknown config key '{key}'{hint}")
 
-    def diff(self, other: "Config") -> dict[str, tuple[Any, Any]]:
+    def diff(self, other: Config) -> dict[str, tuple[Any, Any]]:
         """{path: (mine, theirs)} for every value that differs."""
         return {k: (v, other._flat.get(k)) for k, v in self._flat.items()
                 if other._flat.get(k) != v}
@@ -214,7 +215,7 @@ class Config:
         atomic_write_bytes(path, text.encode())
 
     @classmethod
-    def load(cls, path: str | pathlib.Path) -> "Config":
+    def load(cls, path: str | pathlib.Path) -> Config:
         """Reads a saved config and validates it against the current defaults."""
         data = load_yaml(path)
         return defaults().update(data, source=str(path))

@@ -93,7 +93,6 @@ defaults:
   advnorm: {impl: mean_std, decay: 0.99, max: 1.0e+8}
   retnorm: {impl: std, decay: 0.999, max: 100.0}
   scorenorm: {impl: 'off', decay: 0.99, max: 1.0e+8}
-  dreamer_rews: {extr: 1.0, expl: 0.0}   # critics of the flat Dreamer agent
 
   # Hierarchy (spec §2, §3).
   env_skill_duration: 8

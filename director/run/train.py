@@ -24,7 +24,7 @@ import torch
 from director import checkpoint as ckpt
 from director.agent import RandomAgent, make_agent
 from director.envs import make_env
-from director.logger import Logger, JSONLOutput
+from director.logger import JSONLOutput, Logger
 from director.replay import Replay
 from director.run.driver import Driver
 
@@ -51,7 +51,7 @@ class Settings:
     log_keys_max: str = "^$"
 
     @classmethod
-    def from_config(cls, config) -> "Settings":
+    def from_config(cls, config) -> Settings:
         t = config.train
         return cls(steps=t.steps, train_every=t.train_every, train_steps=t.train_steps,
                    train_fill=t.train_fill, eval_fill=t.eval_fill, pretrain=t.pretrain,
@@ -349,18 +349,22 @@ class Trainer:
 # ---------------------------------------------------------------------------
 # Building the parts from a config.
 
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when available, else cpu; a CUDA request without CUDA fails."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device '{name}' requested but CUDA is not available")
+    return torch.device(name)
+
+
 def setup_torch(config) -> torch.device:
     """Seeds torch, sets its threads, and resolves `config.device`."""
     torch.manual_seed(config.seed)
     threads = config.threads or (1 if config.env.parallel == "process" else 0)
     if threads:
         torch.set_num_threads(threads)
-    device = config.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"device '{config.device}' requested but CUDA is not available")
-    return torch.device(device)
+    return resolve_device(config.device)
 
 
 def env_options(config) -> dict[str, Any]:

@@ -1,0 +1,177 @@
+"""Imagination actor-critic (spec §4): critics with slow targets, λ-returns, normalisers, entropy.
+
+Trajectories are time-major dicts: states `deter [L+1, N, D]`, `stoch [L+1, N, S, C]`
+(plus `goal` for the worker), `action [L+1, N, ...]` (the action taken at each state),
+`cont [L+1, N]`, `weight [L+1, N]` and one `reward_<name> [L, N]` per reward, where
+`reward_<name>[t]` is the reward for the transition s_t -> s_{t+1}.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+
+from director import nets
+from director.dists import entropy_bounds
+from director.normalize import Normalize
+from director.optim import AutoAdapt, Optimizer
+
+
+def lambda_return(reward: torch.Tensor, value: torch.Tensor, disc: torch.Tensor, lam: float) -> torch.Tensor:
+    """λ-returns (spec §4.1): reward, disc [L, N], value [L+1, N] -> R [L, N].
+
+    R_L = v_L;  R_t = r_t + disc_t·((1 − λ)·v_{t+1} + λ·R_{t+1}),  disc_t = γ·cont_{t+1}.
+    """
+    returns = []
+    last = value[-1]
+    for t in reversed(range(reward.shape[0])):
+        last = reward[t] + disc[t] * ((1 - lam) * value[t + 1] + lam * last)
+        returns.append(last)
+    return torch.stack(returns[::-1])
+
+
+def cumulative_weight(cont: torch.Tensor, discount: float) -> torch.Tensor:
+    """weight_t = Π_{i<=t} (γ·cont_i) / γ over the time axis 0 (spec §3.3)."""
+    return torch.cumprod(discount * cont, 0) / discount
+
+
+class VFunction(nn.Module):
+    """A state-value critic for one reward, with a slow target network (spec §4.1)."""
+
+    def __init__(self, name: str, in_dim: int, inputs: list[str], config):
+        super().__init__()
+        c = config.critic
+        self.name, self.inputs = name, list(inputs)
+        self.net = nets.MLP(in_dim, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale)
+        self.target_net = copy.deepcopy(self.net).requires_grad_(False)
+        self.use_slow = config.slow_target
+        self.slow_every = config.slow_target_update
+        self.slow_fraction = config.slow_target_fraction
+        self.discount, self.lam = config.discount, config.return_lambda
+        o = config.critic_opt
+        self.opt = Optimizer("critic", self.net, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
+        self.register_buffer("updates", torch.tensor(-1, dtype=torch.int64))  # spec: starts at -1
+
+    def _value(self, traj: dict, slow: bool) -> torch.Tensor:
+        net = self.target_net if (slow and self.use_slow) else self.net
+        return net(nets.concat_inputs(traj, self.inputs)).mean
+
+    def score(self, traj: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(λ-returns R [L, N], baseline v [L, N]), both from the slow target network."""
+        value = self._value(traj, slow=True)  # [L+1, N], symexp'd
+        reward = traj[f"reward_{self.name}"]
+        disc = self.discount * traj["cont"][1:]
+        return lambda_return(reward, value, disc, self.lam), value[:-1]
+
+    def train_step(self, traj: dict) -> dict[str, torch.Tensor]:
+        """Regress symlog(sg(R_t)) weighted by sg(weight_t); then maybe copy to the target."""
+        traj = {k: v.detach() for k, v in traj.items()}
+        ret, _ = self.score(traj)
+        dist = self.net(nets.concat_inputs({k: traj[k][:-1] for k in self.inputs}, self.inputs))
+        loss = -(dist.log_prob(ret) * traj["weight"][:-1]).mean()
+        metrics = self.opt.step(loss)
+        self._update_slow()
+        reward = traj[f"reward_{self.name}"]
+        metrics.update({
+            "imag_reward_mean": reward.mean(), "imag_reward_std": reward.std(),
+            "imag_critic_mean": dist.mean.detach().mean(), "imag_critic_std": dist.mean.detach().std(),
+            "imag_return_mean": ret.mean(), "imag_return_std": ret.std(),
+        })
+        return metrics
+
+    @torch.no_grad()
+    def _update_slow(self) -> None:
+        # Copies at critic updates 1, 101, 201, ... (spec §4.1).
+        if self.updates < 0 or self.updates >= self.slow_every:
+            for target, source in zip(self.target_net.parameters(), self.net.parameters()):
+                target.lerp_(source, self.slow_fraction)
+            self.updates.zero_()
+        self.updates += 1
+
+
+class ImagActorCritic(nn.Module):
+    """An actor trained on imagined trajectories against several critics (spec §4.2).
+
+    `act_shape` is the action's shape: (A,) for env actions, (8, 8) for the
+    manager's codes. `discrete` picks the one-hot or the Normal actor; `grad`
+    is 'reinforce' or 'backprop'.
+    """
+
+    def __init__(self, config, in_dim: int, inputs: list[str], act_shape: tuple, discrete: bool,
+                 scales: dict[str, float], grad: str, actent_target: float | None = None):
+        super().__init__()
+        if grad not in ("reinforce", "backprop"):
+            raise ValueError(f"unknown actor gradient '{grad}'; known: reinforce, backprop")
+        self.inputs, self.grad, self.discrete = list(inputs), grad, discrete
+        self.act_shape = tuple(act_shape)
+        self.scales = {k: v for k, v in scales.items() if v}
+        if not self.scales:
+            raise ValueError(f"an actor-critic needs at least one non-zero reward scale, got {scales}")
+        a = config.actor
+        dist = config.actor_dist_disc if discrete else config.actor_dist_cont
+        self.actor = nets.MLP(in_dim, self.act_shape, a.layers, a.units, a.act, a.norm, dist, a.outscale,
+                              unimix=a.unimix, minstd=a.minstd, maxstd=a.maxstd)
+        self.critics = nn.ModuleDict({k: VFunction(k, in_dim, inputs, config) for k in self.scales})
+        self.retnorms = nn.ModuleDict({k: Normalize(**config.retnorm.to_dict()) for k in self.scales})
+        self.scorenorms = nn.ModuleDict({k: Normalize(**config.scorenorm.to_dict()) for k in self.scales})
+        self.advnorm = Normalize(**config.advnorm.to_dict())
+        # Entropy (spec §4.4): per-dimension scales over the action shape without the class axis
+        # for discrete actions, over the action dims for continuous ones.
+        self.perdim = config.actent_perdim and (len(self.act_shape) > 1 if discrete else True)
+        self.ent_shape = (self.act_shape[:-1] if discrete else self.act_shape) if self.perdim else ()
+        self.actent_norm = config.actent_norm
+        self.ent_lo, self.ent_hi = entropy_bounds(dist, self.act_shape, a.minstd, a.maxstd, perdim=self.perdim)
+        e = config.actent
+        target = e.target if actent_target is None else actent_target
+        self.actent = AutoAdapt(self.ent_shape, target, e.min, e.max, e.vel, inverse=True, impl=e.impl,
+                                scale=e.scale)
+        o = config.actor_opt
+        self.opt = Optimizer("actor", self.actor, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
+
+    def policy(self, state: dict[str, torch.Tensor]):
+        """The action distribution at `state` (inputs are stop-gradiented, spec §3.3)."""
+        return self.actor(nets.concat_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
+
+    def update(self, traj: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        metrics = {}
+        for name, critic in self.critics.items():
+            metrics.update({f"{name}_{k}": v for k, v in critic.train_step(traj).items()})
+        total = 0.0
+        for name, critic in self.critics.items():
+            ret, base = critic.score(traj)
+            ret_n = self.retnorms[name](ret)
+            base_n = self.retnorms[name](base, update=False)
+            score = self.scorenorms[name](ret_n - base_n)
+            metrics.update(_stats(f"{name}_score", score))
+            total = total + self.scales[name] * score
+        adv = self.advnorm(total)  # weighted sum, then EMA mean/std (spec §4.2 step 3)
+        metrics.update(_stats("adv", adv))
+        loss, actor_metrics = self._actor_loss(traj, adv)
+        metrics.update(actor_metrics)
+        metrics.update(self.opt.step(loss))
+        return metrics
+
+    def _actor_loss(self, traj: dict, adv: torch.Tensor):
+        states = {k: v[:-1] for k, v in traj.items() if k in self.inputs}
+        dist = self.policy(states)
+        if self.grad == "reinforce":
+            objective = dist.log_prob(traj["action"][:-1].detach()) * adv.detach()
+        else:
+            objective = adv  # gradients flow through returns into the dynamics
+        ent = dist.entropy_per_dim() if self.perdim else dist.entropy()
+        ent_n = (ent - self.ent_lo) / (self.ent_hi - self.ent_lo) if self.actent_norm else ent
+        ent_loss, ent_metrics = self.actent(ent_n)
+        if self.perdim:
+            ent_loss = ent_loss.reshape(*ent_loss.shape[:2], -1).sum(-1)
+        loss = ((-objective + ent_loss) * traj["weight"][:-1].detach()).mean()
+        metrics = {f"actent_{k}": v for k, v in ent_metrics.items()}
+        metrics["actor_ent"] = dist.entropy().detach().mean()
+        return loss.float(), metrics
+
+
+def _stats(name: str, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    x = x.detach()
+    return {f"{name}_mean": x.mean(), f"{name}_std": x.std(), f"{name}_mag": x.abs().mean(),
+            f"{name}_max": x.abs().max()}

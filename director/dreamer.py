@@ -1,0 +1,51 @@
+"""The flat Dreamer baseline: the world model plus one actor-critic on extrinsic reward.
+
+It shares every piece with Director except the hierarchy: the same world model,
+imagination from every posterior state of the batch, and the same actor-critic
+(spec §4) with a single `extr` critic on the reward head's predictions.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from director.actor_critic import ImagActorCritic
+from director.agent import LatentAgent
+from director.world_model import WorldModel, imagine
+
+
+class Dreamer(LatentAgent):
+    def __init__(self, config, obs_space, act_space):
+        super().__init__(config, obs_space, act_space)
+        self.wm = WorldModel(config, obs_space, act_space.shape[0])
+        feat = self.wm.rssm.feat_dim
+        grad = config.actor_grad_disc if act_space.discrete else config.actor_grad_cont
+        self.ac = ImagActorCritic(config, feat, ["deter", "stoch"], act_space.shape, act_space.discrete,
+                                  {"extr": 1.0}, grad)
+        self.horizon = config.imag_horizon
+        self.imag_discount = config.imag_discount
+
+    def initial_carry(self, n: int):
+        return None
+
+    def act(self, latent, carry, is_first, mode: str):
+        dist = self.ac.policy(latent)
+        action = dist.mode() if mode == "eval" else dist.sample()
+        return {"action": action}, carry
+
+    def train_behavior(self, post, data) -> dict[str, torch.Tensor]:
+        start = {k: v.reshape(-1, *v.shape[2:]) for k, v in post.items()}  # [B*T, ...]
+        is_terminal = data["is_terminal"].reshape(-1)
+
+        def policy(state):
+            dist = self.ac.policy(state)
+            return dist.rsample(), {}
+
+        backprop = self.ac.grad == "backprop"
+        with self.autocast(), torch.set_grad_enabled(backprop):
+            traj = imagine(self.wm, policy, start, is_terminal, self.horizon, self.imag_discount)
+            reward, _ = self.wm.imagine_rewards({k: traj[k][1:] for k in ("deter", "stoch")})
+        traj["reward_extr"] = reward.float()
+        traj = {k: v.float() if v.is_floating_point() else v for k, v in traj.items()}
+        with self.autocast():
+            return self.ac.update(traj)

@@ -1,0 +1,322 @@
+"""Pin Pad environment (spec §7.1): layouts, dynamics, rendering, episode bookkeeping."""
+
+import re
+import warnings
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from director.envs import EnvError, make_env
+from director.envs.pinpad import LAYOUTS, PinPad, make
+
+NOOP, DOWN, UP, RIGHT, LEFT = range(5)
+
+# The spec §7.1 layout table, verbatim (eight written out as seven + pad 8).
+SPEC_TABLE = {
+    "three": "1: x1–4,y1–4; 2: x6–9,y9–12; 3: x11–14,y1–4",
+    "four": "1: x1–4,y1–4; 2: x11–14,y9–12; 3: x1–4,y9–12; 4: x11–14,y1–4",
+    "five": "1: x1–3,y2–5; 2: x11–14,y10–12; 3: x1–3,y8–11; 4: x11–14,y1–3; 5: x12–14,y5–8",
+    "six": "1: x1–3,y1–3; 2: x12–14,y10–12; 3: x1–2,y5–8; 4: x1–3,y10–12; 5: x12–14,y1–3; 6: x13–14,y5–8",
+    "seven": "1: x1–3,y1–2 + x1–2,y3; 2: x13–14,y10 + x12–14,y11–12; 3: x1–2,y5–8; "
+             "4: x12–14,y1–2 + x13–14,y3; 5: x13–14,y5–8; 6: x1–2,y10 + x1–3,y11–12; 7: x6–9,y11–12",
+}
+SPEC_TABLE["eight"] = SPEC_TABLE["seven"] + "; 8: x6–9,y1–2"
+
+# Hand computed: full colour, and floor(0.1 * c + 0.9 * 255) for the tint (0 -> 229, 128 -> 242).
+FULL = {1: (255, 0, 0), 2: (0, 255, 0), 3: (0, 0, 255), 4: (255, 255, 0),
+        5: (255, 0, 255), 6: (0, 255, 255), 7: (128, 0, 128), 8: (0, 128, 128)}
+TINT = {1: (255, 229, 229), 2: (229, 255, 229), 3: (229, 229, 255), 4: (255, 255, 229),
+        5: (255, 229, 255), 6: (229, 255, 255), 7: (242, 229, 242), 8: (229, 242, 242)}
+WHITE, GREEN, GRAY, BLACK = (255, 255, 255), (223, 255, 223), (192, 192, 192), (0, 0, 0)
+
+
+def spec_pad_cells(row: str) -> dict[int, set[tuple[int, int]]]:
+    """Parses one spec table row into {label: {(x, y), ...}}."""
+    pads = {}
+    for entry in row.split(";"):
+        label, boxes = entry.split(":")
+        cells = set()
+        for box in boxes.split("+"):
+            x0, x1, y0, y1 = re.fullmatch(r"\s*x(\d+)(?:–(\d+))?,y(\d+)(?:–(\d+))?\s*", box).groups()
+            for x in range(int(x0), int(x1 or x0) + 1):
+                for y in range(int(y0), int(y1 or y0) + 1):
+                    cells.add((x, y))
+        pads[int(label)] = cells
+    return pads
+
+
+def cell(image, x, y):
+    """The 4x4 pixel block [4, 4, 3] of cell (x, y)."""
+    return image[4 * y:4 * y + 4, 4 * x:4 * x + 4]
+
+
+def assert_cell(image, x, y, color):
+    block = cell(image, x, y)
+    assert (block == np.array(color, np.uint8)).all(), f"cell {(x, y)}: {block[0, 0]} != {color}"
+
+
+def fresh(layout="three", seed=0):
+    env = PinPad(layout)
+    env.reset(seed=seed)
+    return env
+
+
+def visit(env, *cells):
+    """Puts the player on each cell and stands still there once; returns the rewards."""
+    rewards = []
+    for xy in cells:
+        env.player = xy
+        rewards.append(env.step(NOOP)[1])
+    return rewards
+
+
+@pytest.mark.parametrize("layout", list(SPEC_TABLE))
+def test_layout_pad_cells_match_spec_table(layout):
+    expected = spec_pad_cells(SPEC_TABLE[layout])
+    tiles = PinPad(layout).tiles
+    assert tiles.shape == (14, 16)
+    assert len(LAYOUTS[layout]) == len(expected)
+    for label, cells in expected.items():
+        got = {(int(x), int(y)) for y, x in zip(*np.nonzero(tiles == label))}
+        assert got == cells, f"{layout} pad {label}"
+    ring = np.ones((14, 16), bool)
+    ring[1:-1, 1:-1] = False
+    assert (tiles[ring] == -1).all() and (tiles[~ring] >= 0).all()
+    pad_cells = set().union(*expected.values())
+    assert (tiles > 0).sum() == len(pad_cells)                 # everything else interior is floor
+
+
+def test_moves_follow_the_action_table():
+    env = fresh()
+    for action, delta in [(NOOP, (0, 0)), (DOWN, (0, 1)), (UP, (0, -1)), (RIGHT, (1, 0)), (LEFT, (-1, 0))]:
+        env.player = (7, 6)                                   # open floor
+        env.step(action)
+        assert env.player == (7 + delta[0], 6 + delta[1])
+
+
+def test_walls_block():
+    env = fresh()
+    for start, action in [((1, 1), UP), ((1, 1), LEFT), ((14, 12), DOWN), ((14, 12), RIGHT),
+                          ((7, 1), UP), ((7, 12), DOWN), ((1, 6), LEFT), ((14, 6), RIGHT)]:
+        env.player = start
+        env.step(action)
+        assert env.player == start, (start, action)
+
+
+def test_noop_on_pad_registers_it_once():
+    env = fresh()
+    env.player = (2, 2)                                       # pad 1; setting the player registers nothing
+    assert list(env.history) == []
+    for _ in range(3):
+        env.step(NOOP)
+        assert list(env.history) == [1]
+
+
+def test_walking_within_or_back_into_the_same_pad_does_not_reregister():
+    env = fresh()
+    env.player = (1, 1)
+    for action in [RIGHT, RIGHT, DOWN, DOWN, RIGHT]:          # (2,1) ... (4,3), all pad 1
+        env.step(action)
+        assert list(env.history) == [1]
+    env.player = (4, 4)
+    env.step(RIGHT)                                           # floor (5, 4)
+    env.step(LEFT)                                            # back onto pad 1
+    assert list(env.history) == [1]
+
+
+def test_history_keeps_only_the_last_n_pads():
+    env = fresh()                                             # three pads, target 1, 2, 3
+    pad = {1: (2, 2), 2: (7, 10), 3: (12, 2)}
+    rewards = visit(env, pad[1], pad[3], pad[1], pad[2])
+    assert list(env.history) == [3, 1, 2] and rewards == [0.0] * 4
+    rewards = visit(env, pad[3])                              # last three are now 1, 2, 3
+    assert list(env.history) == [1, 2, 3] and rewards == [10.0]
+
+
+def test_completing_the_sequence_by_walking_rewards_exactly_once():
+    env = fresh()
+    env.player = (4, 4)                                       # corner of pad 1
+    path = [NOOP, RIGHT] + [DOWN] * 5 + [RIGHT] + [UP] * 5 + [RIGHT] * 5 + [NOOP] * 40
+    rewards = [env.step(a)[1] for a in path]
+    assert rewards[17] == 10.0                                # step that enters pad 3 at (11, 4)
+    assert sum(rewards) == 10.0                               # standing on pad 3 afterwards gives nothing
+    assert all(isinstance(r, float) for r in rewards)
+
+
+def test_countdown_shows_green_for_ten_frames_then_teleports_and_clears():
+    destinations = set()
+    for seed in range(8):
+        env = fresh(seed=seed)
+        frames, rewards = [], []
+        env.player = (2, 2)
+        env.step(NOOP)
+        env.player = (7, 10)
+        env.step(NOOP)
+        env.player = (12, 2)
+        for _ in range(11):
+            obs, reward, *_ = env.step(NOOP)
+            frames.append(obs["image"])
+            rewards.append(reward)
+            if len(frames) < 11:                             # during the countdown nothing moves or clears
+                assert env.player == (12, 2) and tuple(env.history) == (1, 2, 3)
+        assert rewards == [10.0] + [0.0] * 10
+        floor = [(x, y) for y, x in zip(*np.nonzero(env.tiles == 0))]
+        for i, frame in enumerate(frames):
+            expected = GREEN if i < 10 else WHITE
+            player = (12, 2) if i < 10 else env.player
+            for x, y in floor:
+                if (x, y) != player:
+                    assert_cell(frame, x, y, expected)
+            assert_cell(frame, 0, 0, GRAY)                    # walls stay gray
+        tile = int(env.tiles[env.player[1], env.player[0]])
+        assert tile != -1
+        assert list(env.history) == ([tile] if tile > 0 else [])
+        assert env.countdown == 0
+        destinations.add(env.player)
+    assert len(destinations) > 1                              # a random cell, not a fixed one
+
+
+def test_move_after_teleport_starts_from_the_new_cell():
+    for seed in range(6):
+        ends = {}
+        for action in (NOOP, RIGHT):
+            env = fresh(seed=seed)
+            visit(env, (2, 2), (7, 10), (12, 2))              # reward, countdown 10
+            for _ in range(9):
+                env.step(NOOP)
+            env.step(action)                                  # countdown hits 0: teleport, then move
+            ends[action] = env.player
+        x, y = ends[NOOP]
+        blocked = env.tiles[y, x + 1] == -1
+        assert ends[RIGHT] == ((x, y) if blocked else (x + 1, y))
+
+
+@pytest.mark.parametrize("layout, stand_on", [("six", 3), ("eight", 7), ("eight", 8)])
+def test_pixel_colours_of_pads_player_walls_and_status_bar(layout, stand_on):
+    env = fresh(layout)
+    pads = spec_pad_cells(SPEC_TABLE[layout])
+    env.player = (7, 6)                                   # open floor, no pad under the player
+    image = env.step(NOOP)[0]["image"]
+    assert image.shape == (64, 64, 3) and image.dtype == np.uint8
+    for label, cells in pads.items():
+        for x, y in cells:
+            assert_cell(image, x, y, TINT[label])
+    assert_cell(image, 7, 6, BLACK)
+    assert_cell(image, 8, 6, WHITE)
+    for x, y in [(0, 0), (15, 0), (0, 13), (15, 13), (5, 0), (0, 7)]:
+        assert_cell(image, x, y, GRAY)
+    for x in range(16):                                   # empty status bar
+        assert_cell(image, x, 14, GRAY)
+        assert_cell(image, x, 15, GRAY)
+    # Standing on a pad draws all of that pad in full colour, the others stay tinted.
+    x0, y0 = min(pads[stand_on])
+    env.player = (x0, y0)
+    image = env.step(NOOP)[0]["image"]
+    assert_cell(image, x0, y0, BLACK)
+    for label, cells in pads.items():
+        for x, y in cells - {(x0, y0)}:
+            assert_cell(image, x, y, FULL[label] if label == stand_on else TINT[label])
+
+
+def test_status_bar_draws_history_entry_i_at_x_2i_plus_1():
+    env = fresh("eight")
+    pads = spec_pad_cells(SPEC_TABLE["eight"])
+    order = [8, 2, 7, 1, 3, 4, 6, 5]
+    visit(env, *[min(pads[label]) for label in order])
+    env.player = (7, 6)
+    image = env.step(NOOP)[0]["image"]
+    assert list(env.history) == order
+    for i, label in enumerate(order):
+        assert_cell(image, 2 * i + 1, 14, FULL[label])
+        assert_cell(image, 2 * i, 14, GRAY)
+    for x in range(16):
+        assert_cell(image, x, 15, GRAY)
+
+
+def test_render_returns_the_current_frame_and_frames_are_not_shared():
+    env = fresh()
+    obs, *_ = env.step(RIGHT)
+    np.testing.assert_array_equal(env.render(), obs["image"])
+    obs["image"][:] = 7                                       # the caller owns the returned array
+    np.testing.assert_array_equal(env.step(NOOP)[0]["image"], env.render())
+    assert env.render()[0, 0, 0] == 192
+
+
+def test_episode_truncates_at_2000_steps_and_never_terminates():
+    env = fresh("five")
+    rng = np.random.default_rng(0)
+    for t in range(1, 2001):
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+        assert terminated is False
+        assert truncated == (t == 2000), t
+    env = PinPad("three", length=5)
+    env.reset(seed=0)
+    assert [env.step(NOOP)[3] for _ in range(5)] == [False] * 4 + [True]
+
+
+def test_reset_with_seed_is_reproducible():
+    def rollout(seed):
+        env = PinPad("four")
+        obs, _ = env.reset(seed=seed)
+        frames, rewards = [obs["image"]], []
+        rng = np.random.default_rng(123)
+        for _ in range(300):
+            obs, reward, *_ = env.step(int(rng.integers(5)))
+            frames.append(obs["image"])
+            rewards.append(reward)
+        return np.stack(frames), rewards
+    a, b = rollout(5), rollout(5)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1]
+    spawns = set()
+    for seed in range(10):
+        env = PinPad("four")
+        env.reset(seed=seed)
+        spawns.add(env.player)
+    assert len(spawns) > 1
+
+
+def test_reset_spawns_on_every_non_wall_cell_and_clears_state():
+    env = fresh()
+    visit(env, (2, 2), (7, 10), (12, 2))
+    env.reset()
+    assert list(env.history) == [] and env.countdown == 0 and env.steps == 0
+    spawns = set()
+    for _ in range(4000):
+        env.reset()
+        spawns.add(env.player)
+    free = {(int(x), int(y)) for y, x in zip(*np.nonzero(env.tiles != -1))}
+    assert len(free) == 14 * 12
+    assert spawns == free                                     # pads included, walls never
+
+
+def test_gymnasium_api_checker_passes():
+    env = PinPad("seven")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert env.action_space.n == 5
+
+
+def test_make_accepts_config_options_and_rejects_bad_size_or_repeat():
+    env = make("pinpad_five", size=[64, 64], repeat=1, seed=3, length=0, gray=False, camera=-1)
+    assert isinstance(env, PinPad) and env.layout == "five" and env.target == (1, 2, 3, 4, 5)
+    assert make("pinpad_three", size=(64, 64)).layout == "three"
+    for size in [(32, 32), [64, 48], 64, "64x64"]:
+        with pytest.raises(EnvError, match="64"):
+            make("pinpad_three", size=size)
+    with pytest.raises(EnvError, match="repeat"):
+        make("pinpad_three", repeat=2)
+    with pytest.raises(EnvError, match="pinpad_three"):
+        make("pinpad_nine")
+
+
+def test_registry_builds_pinpad_with_a_time_limit():
+    env = make_env("pinpad_six", size=[64, 64], repeat=1, length=7)
+    env.reset(seed=0)
+    assert [env.step(NOOP)[3] for _ in range(7)] == [False] * 6 + [True]
+    with pytest.raises(EnvError, match="repeat"):
+        make_env("pinpad_six", repeat=4)
