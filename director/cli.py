@@ -1,7 +1,10 @@
-"""Command line: `director train | envs` (and more as they land).
+"""Command line of director.
 
-    director train [--configs a b] [--key.sub value ...]
-    director envs [REGEX]
+    director train [--configs a b] [--key.sub value ...]   train (or resume) a run
+    director eval  --logdir X [--episodes N] [--video]     evaluate a trained agent
+    director viz   --logdir X [Y ...] [--out FILE]         learning curves and goal strips
+    director bench [--configs ...] [--agent A]             throughput of the train and policy steps
+    director envs  [REGEX]                                 list tasks and their spaces
 
 Every `--key value` of `train` is a config override (see director/configs.yaml);
 `--steps N` is short for `--train.steps N`.
@@ -107,7 +110,22 @@ def cmd_envs(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "envs": cmd_envs}
+def cmd_eval(argv: list[str]) -> int:
+    from director.run.evaluate import main as evaluate_main
+    return evaluate_main(argv)
+
+
+def cmd_viz(argv: list[str]) -> int:
+    from director.viz import main as viz_main
+    return viz_main(argv)
+
+
+def cmd_bench(argv: list[str]) -> int:
+    from director.bench import main as bench_main
+    return bench_main(argv)
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "viz": cmd_viz, "bench": cmd_bench, "envs": cmd_envs}
 
 
 def main(argv: list[str] | None = None) -> int:
