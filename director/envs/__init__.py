@@ -94,3 +94,59 @@ register(Suite(
     factory="director.envs.pinpad:make",
     tasks=tuple(f"pinpad_{n}" for n in ("three", "four", "five", "six", "seven", "eight")),
 ))
+
+# Suites with optional dependencies. Their modules import the heavy packages only
+# inside `make`, so reading PATTERN / TASKS here is cheap.
+register(Suite(
+    name="dmc",
+    pattern=importlib.import_module("director.envs.dmc").PATTERN,
+    factory="director.envs.dmc:make",
+    tasks=importlib.import_module("director.envs.dmc").TASKS,
+    extra="dmc",
+    modules=("dm_control", "mujoco"),
+    system="`apt-get install -y libosmesa6 libosmesa6-dev libegl1 libgl1 libglfw3 libegl-dev` (headless GL)",
+))
+
+register(Suite(
+    name="atari",
+    pattern=importlib.import_module("director.envs.atari").PATTERN,
+    factory="director.envs.atari:make",
+    tasks=importlib.import_module("director.envs.atari").TASKS,
+    extra="atari",
+    modules=("ale_py", "cv2"),
+))
+
+register(Suite(
+    name="crafter",
+    pattern=r"crafter_(reward|noreward)",
+    factory="director.envs.crafter:make",
+    tasks=("crafter_reward", "crafter_noreward"),
+    extra="crafter",
+    modules=("crafter", "numba"),
+))
+
+register(Suite(
+    name="loconav",
+    pattern=importlib.import_module("director.envs.loconav").PATTERN,
+    factory="director.envs.loconav:make",
+    tasks=importlib.import_module("director.envs.loconav").TASKS,
+    extra="loconav",
+    modules=("dm_control", "mujoco", "labmaze"),
+    system="`apt-get install -y libosmesa6 libosmesa6-dev libegl1 libgl1 libglfw3 libegl-dev` (headless GL)",
+))
+
+# deepmind_lab has no pip package: `make` itself fails with build instructions when it is absent.
+register(Suite(
+    name="dmlab",
+    pattern=r"dmlab_\w+",
+    factory="director.envs.dmlab:make",
+    tasks=importlib.import_module("director.envs.dmlab").TASKS,
+    extra="dmlab",
+))
+
+register(Suite(
+    name="gym",
+    pattern=r"gym:.+",
+    factory="director.envs.gym_env:make",
+    tasks=("gym:CartPole-v1",),
+))

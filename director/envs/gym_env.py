@@ -1,0 +1,63 @@
+"""Any registered Gymnasium env as `gym:<id>` (e.g. `gym:CartPole-v1`).
+
+Observations: a uint8 image Box ([h, w] or [h, w, C]) becomes `image` resized
+to `size`; any other Box becomes the float32 vector `vector`; a Dict keeps its
+keys with the same rules per entry. Actions: Discrete(n) (any start) or a Box
+normalised to [-1, 1]. Other spaces raise EnvError. `repeat` > 1 repeats
+actions with summed rewards. The env's own time limit, if registered, stays.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from director.envs import EnvError
+from director.envs.wrappers import ActionRepeat, DictObservation, NormalizeAction, SeedFirstReset
+
+TASKS = ("gym:CartPole-v1",)  # an example: any registered id works
+PATTERN = r"gym:.+"
+
+
+class ShiftDiscrete(gym.ActionWrapper):
+    """Discrete(n, start=s) seen as Discrete(n) starting at 0."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self._start = int(env.action_space.start)
+        self.action_space = gym.spaces.Discrete(int(env.action_space.n))
+
+    def action(self, action):
+        return int(action) + self._start
+
+
+def adapt(env: gym.Env, size=(64, 64), repeat: int = 1) -> gym.Env:
+    """Wraps a Gymnasium env into the registry's conventions (see the module docstring)."""
+    space = env.action_space
+    if isinstance(space, gym.spaces.Discrete):
+        if int(space.start) != 0:
+            env = ShiftDiscrete(env)
+    elif isinstance(space, gym.spaces.Box) and len(space.shape) == 1 and np.issubdtype(space.dtype, np.floating):
+        env = NormalizeAction(env)
+    else:
+        raise EnvError(f"unsupported action space {space}; accepted: Discrete or a 1-D float Box")
+    env = DictObservation(env, size)
+    if int(repeat) != 1:
+        env = ActionRepeat(env, repeat)
+    return env
+
+
+def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None, **_ignored) -> gym.Env:
+    """`gym:<id>` for an id in Gymnasium's registry (ALE ids work when ale-py is installed)."""
+    env_id = task[len("gym:"):]
+    if env_id.startswith("ALE/"):
+        try:
+            import ale_py
+            gym.register_envs(ale_py)
+        except ImportError:
+            raise EnvError(f"'{task}' needs ale-py: install the 'atari' extra") from None
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as error:
+        raise EnvError(f"cannot make Gymnasium env '{env_id}': {error}") from None
+    return SeedFirstReset(adapt(env, size, repeat), seed)
