@@ -4,7 +4,10 @@ Scalars (numbers, 0-d arrays and tensors) go everywhere; videos ([T, H, W, C]
 uint8 or float in [0, 1]) go to TensorBoard as animated GIFs and to
 `logdir/videos/<name>_<step>.mp4`; images ([H, W, C]) go to TensorBoard.
 `metrics.jsonl` holds one JSON object per call: `step` plus the scalar names
-and values.
+and values (non-finite values as null). Each record is appended whole or not at
+all; `Logger.resume(step)` drops the records after a checkpoint's step and tells
+TensorBoard to hide its events after it, so a resumed run neither repeats nor
+skips steps.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from director.checkpoint import StorageError, atomic_write_bytes
+from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable
 
 
 def to_scalar(value: Any) -> float | None:
@@ -45,9 +48,24 @@ def to_uint8(frames: np.ndarray) -> np.ndarray:
     return frames
 
 
-def encode_gif(frames: np.ndarray, fps: int = 20) -> bytes:
-    import imageio.v3 as iio
-    return iio.imwrite("<bytes>", to_uint8(frames), extension=".gif", duration=1000 / fps, loop=0)
+def encode_gif(frames: np.ndarray, fps: int = 20, max_frames: int = 400) -> bytes:
+    """An animated GIF; long videos keep every k-th frame so at most `max_frames` remain.
+
+    Each frame is quantised with the fast octree method: the default median cut
+    took ~0.15 s per frame, which made a 2000-step episode video cost minutes.
+    """
+    import io
+
+    from PIL import Image
+    frames = to_uint8(frames)
+    stride = max(1, -(-len(frames) // max_frames))
+    frames = frames[::stride]
+    images = [Image.fromarray(f).quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+              for f in frames]
+    buffer = io.BytesIO()
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
+                   duration=int(1000 * stride / fps), loop=0)
+    return buffer.getvalue()
 
 
 def write_mp4(path: str | pathlib.Path, frames: np.ndarray, fps: int = 20) -> None:
@@ -99,19 +117,15 @@ class JSONLOutput:
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
         record = {"step": int(step)}
         record.update({k: (v if math.isfinite(v) else None) for k, v in scalars.items()})
-        try:
-            with open(self.path, "a") as file:
-                file.write(json.dumps(record) + "\n")
-                file.flush()
-        except OSError as error:
-            raise StorageError(error.errno, f"cannot append to {self.path}: {error.strerror}") from error
+        append_bytes(self.path, (json.dumps(record, allow_nan=False) + "\n").encode())
 
     def truncate_after(self, step: int) -> int:
         """Drops records with step > `step` (after resuming from a checkpoint); returns how many."""
         if not self.path.exists():
             return 0
+        text = self.path.read_text()
         kept, dropped = [], 0
-        for line in self.path.read_text().splitlines():
+        for line in text.splitlines():
             try:
                 record = json.loads(line)
             except json.JSONDecodeError:
@@ -121,15 +135,19 @@ class JSONLOutput:
                 dropped += 1
             else:
                 kept.append(line)
-        if dropped:
+        if dropped or (text and not text.endswith("\n")):  # never append onto a cut line
             atomic_write_bytes(self.path, "".join(line + "\n" for line in kept).encode())
         return dropped
 
 
 class TensorBoardOutput:
-    def __init__(self, logdir: pathlib.Path):
+    def __init__(self, logdir: pathlib.Path, purge_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
-        self.writer = SummaryWriter(str(logdir), max_queue=1000, flush_secs=30)
+        try:
+            self.writer = SummaryWriter(str(logdir), max_queue=1000, flush_secs=30, purge_step=purge_step)
+        except OSError as error:
+            raise StorageError(error.errno, f"cannot write TensorBoard events to {logdir}: "
+                               f"{error.strerror}") from error
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
         for key, value in scalars.items():
@@ -162,10 +180,7 @@ class Logger:
     def __init__(self, logdir: str | pathlib.Path, total_steps: int | None = None,
                  terminal: bool = True, tensorboard: bool = True, videos: bool = True, fps: int = 20):
         self.logdir = pathlib.Path(logdir)
-        try:
-            self.logdir.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise StorageError(error.errno, f"cannot create logdir {self.logdir}: {error.strerror}") from error
+        check_writable(self.logdir)  # fail before any work with a message naming the folder
         self.jsonl = JSONLOutput(self.logdir)
         self.terminal = TerminalOutput(total_steps) if terminal else None
         self.tensorboard = TensorBoardOutput(self.logdir) if tensorboard else None
@@ -190,6 +205,17 @@ class Logger:
             self.tensorboard(step, scalars)
         if self.terminal:
             self.terminal(step, scalars)
+
+    def resume(self, step: int) -> int:
+        """Continues a run from a checkpoint at `step`: drops later metric records; returns how many.
+
+        TensorBoard gets a new event file whose `purge_step` hides the old events after `step`.
+        """
+        dropped = self.jsonl.truncate_after(step)
+        if self.tensorboard:
+            self.tensorboard.close()
+            self.tensorboard = TensorBoardOutput(self.logdir, purge_step=step + 1)
+        return dropped
 
     def video(self, step: int, name: str, frames: np.ndarray) -> None:
         if self.tensorboard:

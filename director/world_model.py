@@ -32,7 +32,7 @@ def preprocess(batch: dict[str, Any], device: torch.device) -> dict[str, torch.T
         if key.startswith("log_"):
             continue
         tensor = torch.as_tensor(np.asarray(value)).to(device, non_blocking=True)
-        if tensor.dtype == torch.uint8 and tensor.ndim >= 3:
+        if tensor.dtype == torch.uint8 and tensor.ndim > 3:  # batched images [N, H, W, C] or [B, T, H, W, C]
             tensor = tensor.float() / 255.0
         else:
             tensor = tensor.float()

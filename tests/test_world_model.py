@@ -1,0 +1,527 @@
+"""World model (spec §1): shapes, RSSM bookkeeping, KL balance, loss terms, optimiser, learning, bf16."""
+
+import contextlib
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from director import config as cfg
+from director.dists import symlog
+from director.envs import make_env
+from director.world_model import WorldModel, preprocess
+
+ACT = 5  # Pin Pad's 5 discrete actions
+IMAGE = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+
+
+def make_config(**overrides):
+    return cfg.build(["pinpad", "debug"], {"agent": "dreamer", "task": "pinpad_three", **overrides})
+
+
+def image_space():
+    return gym.spaces.Dict({"image": IMAGE})
+
+
+def vector_space():
+    """An image, a vector [5] and a scalar observation."""
+    return gym.spaces.Dict({"image": IMAGE, "vec": gym.spaces.Box(-1, 1, (5,), np.float32),
+                            "speed": gym.spaces.Box(-1, 1, (), np.float32)})
+
+
+def random_batch(b, t, seed=0, vectors=False):
+    """A numpy batch [B, T] as the replay gives it (is_first at t = 0, zero action there)."""
+    rng = np.random.default_rng(seed)
+    batch = {
+        "image": rng.integers(0, 256, (b, t, 64, 64, 3), dtype=np.uint8),
+        "action": np.eye(ACT, dtype=np.float32)[rng.integers(0, ACT, (b, t))],
+        "reward": (rng.random((b, t)) < 0.3).astype(np.float32) * 10.0,
+        "is_first": np.zeros((b, t), bool), "is_last": np.zeros((b, t), bool),
+        "is_terminal": rng.random((b, t)) < 0.2,
+    }
+    batch["is_first"][:, 0] = True
+    batch["action"][:, 0] = 0
+    if vectors:
+        batch["vec"] = rng.uniform(-1, 1, (b, t, 5)).astype(np.float32)
+        batch["speed"] = rng.uniform(-1, 1, (b, t)).astype(np.float32)
+    return batch
+
+
+def pinpad_batch(b, t, seed=0):
+    """Real Pin Pad data [B, T]: B episodes from reset, random actions; action[t] produced obs t."""
+    env = make_env("pinpad_three")
+    rng = np.random.default_rng(seed)
+    keys = ("image", "action", "reward", "is_first", "is_last", "is_terminal")
+    batch = {k: [] for k in keys}
+    for i in range(b):
+        obs, _ = env.reset(seed=seed * 1000 + i)
+        rows = {k: [] for k in keys}
+        action, reward, first, terminal = np.zeros(ACT, np.float32), 0.0, True, False
+        for _ in range(t):
+            for k, v in zip(keys, (obs["image"], action, reward, first, False, terminal)):
+                rows[k].append(v)
+            index = int(rng.integers(ACT))
+            obs, reward, terminal, _, _ = env.step(index)
+            action, first = np.eye(ACT, dtype=np.float32)[index], False
+        for k in keys:
+            batch[k].append(rows[k])
+    env.close()
+    out = {k: np.asarray(v) for k, v in batch.items()}
+    out["reward"] = out["reward"].astype(np.float32)
+    return out
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread: on the shared 2-core machine two threads are up to 20x slower under load."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def wm():
+    torch.manual_seed(0)
+    return WorldModel(make_config(), image_space(), ACT)
+
+
+def random_state(rssm, b, generator=None):
+    deter = torch.tanh(torch.randn(b, rssm.deter, generator=generator))
+    index = torch.randint(0, rssm.classes, (b, rssm.stoch), generator=generator)
+    return {"deter": deter, "stoch": F.one_hot(index, rssm.classes).float(),
+            "logit": torch.randn(b, rssm.stoch, rssm.classes, generator=generator)}
+
+
+# --------------------------------------------------------------------------- preprocessing
+
+
+def test_preprocess_scales_images_adds_cont_and_drops_log_keys():
+    batch = random_batch(2, 3)
+    batch["log_score"] = np.ones((2, 3), np.float32)
+    batch["bytes"] = np.full((2, 3, 4), 200, np.uint8)  # a uint8 vector [B, T, 4] is not an image
+    data = preprocess(batch, torch.device("cpu"))
+    assert "log_score" not in data
+    assert data["image"].dtype == torch.float32
+    torch.testing.assert_close(data["image"], torch.as_tensor(batch["image"]).float() / 255.0)  # not −0.5
+    assert torch.equal(data["bytes"], torch.full((2, 3, 4), 200.0))
+    assert data["is_first"].dtype == torch.float32 and torch.equal(data["is_first"][:, 0], torch.ones(2))
+    assert torch.equal(data["cont"], 1.0 - torch.as_tensor(batch["is_terminal"]).float())
+    # One policy step [N, H, W, C] is scaled like a batch [B, T, H, W, C].
+    step = preprocess({k: v[:, 0] for k, v in batch.items()}, torch.device("cpu"))
+    torch.testing.assert_close(step["image"], data["image"][:, 0])
+
+
+# --------------------------------------------------------------------------- shapes
+
+
+def test_module_shapes_image_only(wm):
+    b, t = 2, 3
+    data = preprocess(random_batch(b, t), torch.device("cpu"))
+    assert wm.encoder.cnn_keys == ["image"] and wm.encoder.mlp_keys == []
+    assert wm.decoder.cnn_keys == ["image"] and wm.decoder.mlp_keys == []
+    embed = wm.encoder(data)
+    # debug: depth 16, kernels 4,4,4,4: 64 -> 31 -> 14 -> 6 -> 2, channels 128 -> 2·2·128.
+    assert embed.shape == (b, t, 512)
+    post, prior = wm.rssm.observe(embed, data["action"], data["is_first"])
+    for state in (post, prior):
+        assert state["deter"].shape == (b, t, 1024)
+        assert state["stoch"].shape == (b, t, 8, 8) and state["logit"].shape == (b, t, 8, 8)
+        assert torch.equal(state["stoch"].sum(-1), torch.ones(b, t, 8))  # one-hot
+        assert state["logit"].dtype == torch.float32
+        assert state["deter"].abs().max() < 1
+    assert torch.equal(post["deter"], prior["deter"])
+    feat = wm.rssm.features(post)
+    assert feat.shape == (b, t, wm.rssm.feat_dim) == (b, t, 1024 + 64)
+    torch.testing.assert_close(feat, torch.cat([post["deter"], post["stoch"].reshape(b, t, 64)], -1))
+    image = wm.decoder(feat)["image"].mode()
+    assert image.shape == (b, t, 64, 64, 3) and image.dtype == torch.float32
+    assert image.min() >= 0 and image.max() <= 1  # sigmoid mean
+    assert wm.heads["reward"](feat).mean.shape == (b, t)
+    cont = wm.heads["cont"](feat).mean
+    assert cont.shape == (b, t) and cont.min() > 0 and cont.max() < 1
+
+
+def test_module_shapes_image_and_vectors():
+    torch.manual_seed(0)
+    config = make_config(**{"encoder.mlp_keys": ".*", "decoder.mlp_keys": ".*"})
+    model = WorldModel(config, vector_space(), ACT)
+    # '.*' also feeds reward and is_terminal to the encoder (spec §1.3); the decoder
+    # reconstructs rank-1 vectors only (never scalars, never reward/is_*) (spec §1.5).
+    assert model.encoder.mlp_keys == ["speed", "vec", "reward", "is_terminal"]  # gymnasium sorts Dict keys
+    assert model.encoder.mlp.in_dim == 5 + 1 + 1 + 1
+    assert model.decoder.mlp_keys == ["vec"]
+    b, t = 2, 3
+    data = preprocess(random_batch(b, t, vectors=True), torch.device("cpu"))
+    embed = model.encoder(data)
+    assert embed.shape == (b, t, 512 + 512)  # CNN 512 ++ MLP 512 (debug keeps encoder.mlp_units, spec §7.4)
+    post, _ = model.rssm.observe(embed, data["action"], data["is_first"])
+    feat = model.rssm.features(post)
+    dists = model.decoder(feat)
+    assert set(dists) == {"image", "vec"}
+    assert dists["vec"].mean.shape == (b, t, 5) and dists["image"].mean.shape == (b, t, 64, 64, 3)
+    # The vector loss is the summed squared error over its 5 dims.
+    torch.manual_seed(1)
+    loss, post, metrics = model.loss(data)
+    vec = model.decoder(model.rssm.features(post))["vec"].mean
+    torch.testing.assert_close(metrics["vec_loss_mean"], ((vec - data["vec"]) ** 2).sum(-1).mean())
+    # Only the named keys when the pattern names them.
+    only = WorldModel(make_config(**{"encoder.mlp_keys": "vec", "decoder.mlp_keys": "vec"}), vector_space(), ACT)
+    assert only.encoder.mlp_keys == ["vec"] and only.encoder.mlp.in_dim == 5
+    assert only.decoder.mlp_keys == ["vec"]
+
+
+# --------------------------------------------------------------------------- RSSM
+
+
+def test_img_step_by_hand(wm):
+    rssm = wm.rssm
+    gen = torch.Generator().manual_seed(3)
+    prev = random_state(rssm, 4, gen)
+    action = F.one_hot(torch.randint(0, ACT, (4,), generator=gen), ACT).float()
+    out = rssm.img_step(prev, action, sample=False)
+    x = rssm.img_in(torch.cat([prev["stoch"].reshape(4, -1), action], -1))
+    deter = rssm.gru(x, prev["deter"])
+    logit = rssm.img_stats(rssm.img_out(deter)).reshape(4, 8, 8)
+    torch.testing.assert_close(out["deter"], deter)
+    torch.testing.assert_close(out["logit"], logit)
+    assert torch.equal(out["stoch"], F.one_hot(logit.argmax(-1), 8).float())
+    # obs_step: the posterior logits come from obs_out over [prior deter, embed]; post deter = prior deter.
+    embed = torch.randn(4, rssm.obs_out.linear.in_features - rssm.deter, generator=gen)
+    post, prior = rssm.obs_step(prev, action, embed, torch.zeros(4), sample=False)
+    torch.testing.assert_close(prior["deter"], deter)
+    torch.testing.assert_close(post["deter"], deter)
+    post_logit = rssm.obs_stats(rssm.obs_out(torch.cat([deter, embed], -1))).reshape(4, 8, 8)
+    torch.testing.assert_close(post["logit"], post_logit)
+
+
+def test_initial_state_and_get_stoch_is_the_prior_mode(wm):
+    rssm = wm.rssm
+    with torch.no_grad():
+        rssm.initial.copy_(torch.randn(rssm.deter))
+    try:
+        state = rssm.initial_state(3)
+        torch.testing.assert_close(state["deter"], torch.tanh(rssm.initial).expand(3, -1))
+        assert torch.equal(state["logit"], torch.zeros(3, 8, 8))
+        deter = torch.tanh(torch.randn(5, rssm.deter))
+        logit = rssm.img_stats(rssm.img_out(deter)).reshape(5, 8, 8)
+        assert torch.equal(rssm.get_stoch(deter), F.one_hot(logit.argmax(-1), 8).float())
+        assert torch.equal(state["stoch"], rssm.get_stoch(state["deter"]))
+    finally:
+        with torch.no_grad():
+            rssm.initial.zero_()
+
+
+def test_obs_step_at_is_first_uses_initial_state_and_zero_action(wm):
+    rssm = wm.rssm
+    gen = torch.Generator().manual_seed(4)
+    with torch.no_grad():
+        rssm.initial.copy_(torch.randn(rssm.deter, generator=gen))
+    try:
+        prev = random_state(rssm, 3, gen)
+        action = F.one_hot(torch.randint(0, ACT, (3,), generator=gen), ACT).float()
+        embed = torch.randn(3, 512, generator=gen)
+        torch.manual_seed(9)
+        reset_post, reset_prior = rssm.obs_step(prev, action, embed, torch.ones(3))
+        torch.manual_seed(9)
+        init_post, init_prior = rssm.obs_step(rssm.initial_state(3), torch.zeros(3, ACT), embed, torch.zeros(3))
+        for a, b in ((reset_post, init_post), (reset_prior, init_prior)):
+            for key in a:
+                assert torch.equal(a[key], b[key]), key
+        # Mixed batch: only rows with is_first are reset (deterministic mode to compare row-wise).
+        mixed, _ = rssm.obs_step(prev, action, embed, torch.tensor([1.0, 0.0, 1.0]), sample=False)
+        kept, _ = rssm.obs_step(prev, action, embed, torch.zeros(3), sample=False)
+        reset, _ = rssm.obs_step(prev, action, embed, torch.ones(3), sample=False)
+        for key in mixed:
+            assert torch.equal(mixed[key][[0, 2]], reset[key][[0, 2]]), key
+            assert torch.equal(mixed[key][1], kept[key][1]), key
+        assert not torch.allclose(kept["deter"][0], reset["deter"][0])
+    finally:
+        with torch.no_grad():
+            rssm.initial.zero_()
+
+
+def test_learned_initial_vector_gets_gradient_through_the_reset(wm):
+    rssm = wm.rssm
+    gen = torch.Generator().manual_seed(5)
+    prev = random_state(rssm, 3, gen)
+    action = F.one_hot(torch.randint(0, ACT, (3,), generator=gen), ACT).float()
+    embed = torch.randn(3, 512, generator=gen)
+
+    def grad(is_first, start=None):
+        act = action if start is None else torch.zeros_like(action)
+        post, prior = rssm.obs_step(start or prev, act, embed, is_first, sample=False)
+        loss = post["deter"].pow(2).sum() + post["logit"].pow(2).sum() + prior["logit"].pow(3).sum()
+        (g,) = torch.autograd.grad(loss, [rssm.initial], allow_unused=True)
+        return torch.zeros(rssm.deter) if g is None else g
+
+    assert rssm.initial.requires_grad
+    assert torch.equal(grad(torch.zeros(3)), torch.zeros(rssm.deter))  # no reset, no gradient
+    through_reset = grad(torch.ones(3))
+    assert through_reset.abs().sum() > 0
+    # The same gradient as when the learned initial state is passed in explicitly.
+    explicit = grad(torch.zeros(3), rssm.initial_state(3))
+    torch.testing.assert_close(through_reset, explicit)
+
+
+def test_observe_equals_a_manual_obs_step_loop(wm):
+    data = preprocess(random_batch(2, 5, seed=2), torch.device("cpu"))
+    data["is_first"][1, 3] = 1.0  # an episode start inside the chunk
+    embed = wm.encoder(data)
+    torch.manual_seed(11)
+    post, prior = wm.rssm.observe(embed, data["action"], data["is_first"])
+    torch.manual_seed(11)
+    state = wm.rssm.initial_state(2)
+    for t in range(5):
+        # action[t] is the action that produced obs t: it is fed together with embed[t].
+        state, step_prior = wm.rssm.obs_step(state, data["action"][:, t], embed[:, t], data["is_first"][:, t])
+        for key in state:
+            assert torch.equal(post[key][:, t], state[key]), (key, t)
+            assert torch.equal(prior[key][:, t], step_prior[key]), (key, t)
+
+
+def test_imagine_scans_img_step(wm):
+    gen = torch.Generator().manual_seed(6)
+    start = random_state(wm.rssm, 2, gen)
+    actions = F.one_hot(torch.randint(0, ACT, (2, 4), generator=gen), ACT).float()
+    torch.manual_seed(2)
+    states = wm.rssm.imagine(actions, start)
+    torch.manual_seed(2)
+    state = start
+    for t in range(4):
+        state = wm.rssm.img_step(state, actions[:, t])
+        for key in state:
+            assert torch.equal(states[key][:, t], state[key])
+
+
+# --------------------------------------------------------------------------- loss
+
+
+def _patched_logits(model, monkeypatch, post_logit, prior_logit):
+    """Makes observe return the given leaf logits, so that only the KL term depends on them."""
+    original = model.rssm.observe
+
+    def observe(*args, **kwargs):
+        post, prior = original(*args, **kwargs)
+        return {**post, "logit": post_logit}, {**prior, "logit": prior_logit}
+
+    monkeypatch.setattr(model.rssm, "observe", observe)
+
+
+def test_kl_balance_value_and_gradient_shares(monkeypatch):
+    torch.manual_seed(0)
+    model = WorldModel(make_config(), image_space(), ACT)
+    b, t = 2, 3
+    data = preprocess(random_batch(b, t), torch.device("cpu"))
+    gen = torch.Generator().manual_seed(7)
+    post_logit = (0.5 * torch.randn(b, t, 8, 8, generator=gen)).requires_grad_()
+    prior_logit = (0.5 * torch.randn(b, t, 8, 8, generator=gen)).requires_grad_()
+    _patched_logits(model, monkeypatch, post_logit, prior_logit)
+    loss, _, metrics = model.loss(data)
+    # Hand computation with softmaxes: per categorical KL, summed over the 8 latents.
+    p, q = torch.softmax(post_logit.detach(), -1), torch.softmax(prior_logit.detach(), -1)
+    kl_cat = (p * (p.log() - q.log())).sum(-1)  # [B, T, 8]
+    kl = kl_cat.sum(-1)  # [B, T]
+    torch.testing.assert_close(metrics["kl"], kl.mean())
+    torch.testing.assert_close(metrics["wmkl_mean"], kl.mean())  # both balance sides have the KL's value
+    # AutoAdapt is updated before use: mean KL < 3.5/1.1 -> scale 1/1.1 from its initial 1.0.
+    assert kl.mean() < 3.5 / 1.1
+    scale = 1 / 1.1
+    torch.testing.assert_close(metrics["wmkl_scale_mean"], torch.tensor(scale))
+    torch.testing.assert_close(metrics["kl_loss_mean"], scale * kl.mean())
+    # Gradients: post logits get the 0.2 share of dKL/dpost, prior logits the 0.8 share of dKL/dprior.
+    g_post, g_prior = torch.autograd.grad(loss, [post_logit, prior_logit])
+    d_post = p * (p.log() - q.log() - kl_cat[..., None])  # dKL(p || q)/dpost logits
+    d_prior = q - p  # dKL(p || q)/dprior logits
+    n = b * t
+    torch.testing.assert_close(g_post, scale * 0.2 * d_post / n)
+    torch.testing.assert_close(g_prior, scale * 0.8 * d_prior / n)
+
+
+def test_kl_scale_is_capped_and_not_updated_by_report(monkeypatch):
+    torch.manual_seed(0)
+    model = WorldModel(make_config(), image_space(), ACT)
+    data = preprocess(random_batch(2, 6), torch.device("cpu"))
+    gen = torch.Generator().manual_seed(8)
+    big = (3 * torch.randn(2, 6, 8, 8, generator=gen)).requires_grad_()
+    _patched_logits(model, monkeypatch, big, torch.zeros(2, 6, 8, 8))
+    _, _, metrics = model.loss(data)
+    assert metrics["wmkl_mean"] > 3.5 * 1.1  # would grow the scale, but it is capped at 1.0
+    assert model.kl_adapt.scale == 1.0
+    with torch.no_grad():
+        model.kl_adapt.scale.fill_(0.5)
+    model.report(data, contextlib.nullcontext)
+    assert model.kl_adapt.scale == 0.5
+
+
+def test_loss_terms_by_hand(wm):
+    data = preprocess(random_batch(2, 4, seed=3), torch.device("cpu"))
+    torch.manual_seed(3)
+    loss, post, metrics = wm.loss(data, update_kl=False)
+    feat = wm.rssm.features(post)
+    image = wm.decoder(feat)["image"].mean
+    image_loss = ((image - data["image"]) ** 2).sum((-3, -2, -1))  # summed, not averaged
+    reward_raw = wm.heads["reward"](feat).pred
+    reward_loss = (reward_raw - symlog(data["reward"])) ** 2
+    cont_logit = torch.special.logit(wm.heads["cont"](feat).mean.double()).float()
+    cont_loss = F.binary_cross_entropy_with_logits(cont_logit, data["cont"], reduction="none")
+    torch.testing.assert_close(metrics["image_loss_mean"], image_loss.mean())
+    torch.testing.assert_close(metrics["reward_loss_mean"], reward_loss.mean())
+    torch.testing.assert_close(metrics["cont_loss_mean"], cont_loss.mean(), rtol=1e-4, atol=1e-5)
+    total = sum(metrics[f"{k}_loss_mean"] for k in ("image", "reward", "cont", "kl"))
+    torch.testing.assert_close(loss, total)
+    assert loss.dtype == torch.float32 and loss.ndim == 0
+    assert metrics["model_loss_mean"] == loss.detach()
+    for name in ("prior_ent", "post_ent", "reward_pos_loss", "reward_neg_acc", "cont_rate", "kl_loss_std",
+                 "wmkl_scale_std"):
+        assert name in metrics
+    torch.testing.assert_close(metrics["cont_avg"], data["cont"].mean())
+    assert 0 < metrics["prior_ent"] <= 8 * math.log(8) + 1e-5
+
+
+@pytest.mark.parametrize("head", ["image", "reward", "cont"])
+def test_heads_backprop_into_the_rssm_and_encoder(head):
+    # grad_heads = [decoder, reward, cont]: with every other loss scale (the KL's too) at zero, the
+    # model loss of one head alone still trains the encoder and the RSSM through the posterior.
+    scales = {f"loss_scales.{k}": float(k == head) for k in ("kl", "image", "reward", "cont")}
+    torch.manual_seed(0)
+    model = WorldModel(make_config(**scales), image_space(), ACT)
+    data = preprocess(random_batch(2, 3), torch.device("cpu"))
+    loss, _, metrics = model.loss(data)
+    torch.testing.assert_close(loss, metrics[f"{head}_loss_mean"])
+    shared = [model.encoder.cnn.net[0].weight, model.rssm.obs_out.linear.weight, model.rssm.gru.linear.weight,
+              model.rssm.initial]
+    grads = torch.autograd.grad(loss, shared + [model.rssm.img_stats.weight], allow_unused=True)
+    assert all(g is not None and g.abs().sum() > 0 for g in grads[:-1])
+    assert grads[-1] is None or not grads[-1].any()  # the prior head is trained by the KL only
+
+
+def test_imagined_rewards_are_symexp_of_the_head_and_cont_a_probability(wm):
+    gen = torch.Generator().manual_seed(9)
+    states = random_state(wm.rssm, 6, gen)
+    with torch.no_grad():
+        wm.heads["reward"].head.out.bias.fill_(1.5)  # a non-zero raw output, symexp(1.5) = e^1.5 − 1
+    try:
+        reward, cont = wm.imagine_rewards(states)
+        feat = wm.rssm.features(states)
+        raw = wm.heads["reward"].head.out(wm.heads["reward"].layers(feat))[..., 0]
+        torch.testing.assert_close(reward, torch.sign(raw) * torch.expm1(raw.abs()))
+        logit = wm.heads["cont"].head.out(wm.heads["cont"].layers(feat))[..., 0]
+        torch.testing.assert_close(cont, torch.sigmoid(logit))  # the mean, never a sample
+    finally:
+        with torch.no_grad():
+            wm.heads["reward"].head.out.bias.zero_()
+
+
+def test_model_optimizer_covers_the_world_model_and_decays_only_kernels():
+    config = make_config(**{"model_opt.wd": 0.5, "model_opt.lr": 0.1, "encoder.mlp_keys": ".*",
+                            "decoder.mlp_keys": ".*"})
+    torch.manual_seed(0)
+    model = WorldModel(config, vector_space(), ACT)  # with an MLP encoder/decoder too
+    named = dict(model.named_parameters())
+    assert {id(p) for p in model.opt.params} == {id(p) for p in named.values()}
+    for prefix in ("encoder.cnn", "encoder.mlp", "rssm.", "decoder.cnn", "decoder.mlp", "decoder.heads",
+                   "heads.reward", "heads.cont"):
+        assert any(n.startswith(prefix) for n in named), prefix
+    assert "rssm.initial" in named
+    data = preprocess(random_batch(2, 3, vectors=True), torch.device("cpu"))
+    before = {n: p.detach().clone() for n, p in named.items()}
+    loss, _, _ = model.loss(data)
+    model.opt.step(0.0 * loss)  # zero gradients: the Adam step is exactly zero, only the decay acts
+    factor = 1.0 - 0.5 * 0.1
+    decayed = [n for n, p in named.items() if not torch.equal(p, before[n])]
+    for name in decayed:
+        torch.testing.assert_close(named[name], before[name] * factor, rtol=0, atol=1e-7)
+    assert set(decayed) == {n for n, p in named.items() if p.ndim >= 2}
+    kept = set(named) - set(decayed)
+    assert "rssm.initial" in kept
+    assert {"rssm.gru.norm.weight", "rssm.gru.norm.bias", "rssm.img_stats.bias",
+            "heads.reward.head.out.bias"} <= kept
+    assert {"encoder.cnn.net.1.norm.weight", "decoder.cnn.net.1.norm.bias"} <= kept  # conv channel norms
+
+
+# --------------------------------------------------------------------------- learning and report
+
+
+def _fit(steps, b, t):
+    torch.manual_seed(0)
+    model = WorldModel(make_config(), image_space(), ACT)
+    data = preprocess(pinpad_batch(b, t), torch.device("cpu"))
+    history = []
+    for _ in range(steps):
+        _, metrics = model.train_step(data, contextlib.nullcontext)
+        history.append({k: float(metrics[k]) for k in ("image_loss_mean", "model_loss_mean",
+                                                        "cont_loss_mean", "model_grad_steps")})
+    return history
+
+
+def test_pinpad_batch_layout():
+    batch = pinpad_batch(2, 5)
+    assert batch["image"].shape == (2, 5, 64, 64, 3) and batch["image"].dtype == np.uint8
+    assert batch["is_first"][:, 0].all() and not batch["is_first"][:, 1:].any()
+    assert (batch["action"][:, 0] == 0).all() and (batch["action"][:, 1:].sum(-1) == 1).all()
+    # The image changes from one step to the next only where the player moved.
+    assert batch["image"].std() > 0
+
+
+def test_world_model_loss_falls_on_real_pinpad_data():
+    # Measured (B 2, T 8): image loss 2325 -> 974 after 40 steps, 668 after 60 (0.25 s a step).
+    history = _fit(60, 2, 8)
+    assert history[-1]["model_grad_steps"] == 60
+    assert history[-1]["image_loss_mean"] < 0.5 * history[0]["image_loss_mean"]
+    assert history[-1]["model_loss_mean"] < 0.5 * history[0]["model_loss_mean"]
+
+
+@pytest.mark.slow
+def test_world_model_loss_falls_far_within_200_steps():
+    # Measured (B 4, T 8): image loss 2326 -> 89 after 200 steps; cont loss 0.61 -> 0.02.
+    history = _fit(200, 4, 8)
+    assert history[-1]["image_loss_mean"] < 0.1 * history[0]["image_loss_mean"]
+    assert history[-1]["cont_loss_mean"] < 0.25 * history[0]["cont_loss_mean"]
+
+
+def test_report_open_loop_video(wm):
+    data = preprocess(random_batch(7, 8), torch.device("cpu"))
+    scale = wm.kl_adapt.scale.clone()
+    out = wm.report(data, contextlib.nullcontext)
+    video = out["openl_image"]
+    # [T, 3H (truth, model, error), 6W (six sequences), C] uint8.
+    assert video.shape == (8, 3 * 64, 6 * 64, 3) and video.dtype == np.uint8
+    truth = (data["image"][:6].numpy() * 255).astype(np.uint8)
+    np.testing.assert_allclose(video[:, :64, 64:128].astype(int), truth[1].astype(int), atol=1)
+    assert "image_loss_mean" in out and torch.equal(wm.kl_adapt.scale, scale)
+
+
+# --------------------------------------------------------------------------- precision
+
+# Measured on this CPU (the fixed Pin Pad batch below, B 4, T 8, untrained debug model, sampling seeds 0-3):
+# |bf16 − float32| was <= 2.4e-4 relative for the image and model loss (2.4e-5 at the seed the test uses;
+# the larger values come from one of the 256 sampled latents flipping), <= 3.5e-3 relative for the KL,
+# and <= 0.003 absolute for the (tiny) reward and continue losses. Wrong casts this catches: feeding the
+# bf16-rounded image as the target moves the image loss by 1.1e-3 relative (2x the bound) at seed 0.
+BF16_TOLERANCE = {"image_loss_mean": (5e-4, 0.0), "model_loss_mean": (5e-4, 0.0),
+                  "kl_loss_mean": (5e-3, 0.0), "reward_loss_mean": (0.0, 0.01), "cont_loss_mean": (0.0, 0.01)}
+
+
+def test_bf16_losses_match_float32():
+    torch.manual_seed(0)
+    model = WorldModel(make_config(), image_space(), ACT)
+    data = preprocess(pinpad_batch(4, 8), torch.device("cpu"))
+
+    def losses(context):
+        torch.manual_seed(0)
+        with torch.no_grad(), context:
+            embed = model.encoder(data)
+            _, post, metrics = model.loss(data, update_kl=False)
+        return embed.dtype, post, {k: float(metrics[k]) for k in BF16_TOLERANCE}
+
+    dtype32, post32, full = losses(contextlib.nullcontext())
+    dtype16, post16, half = losses(torch.autocast("cpu", dtype=torch.bfloat16))
+    assert dtype32 == torch.float32 and dtype16 == torch.bfloat16  # autocast really ran in bf16
+    assert post16["logit"].dtype == torch.float32  # logits, KL and losses stay float32
+    for key, (rtol, atol) in BF16_TOLERANCE.items():
+        assert abs(half[key] - full[key]) <= rtol * abs(full[key]) + atol, (key, full[key], half[key])
+    assert half["image_loss_mean"] != full["image_loss_mean"]
