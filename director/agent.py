@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import contextlib
-import copy
 from typing import Any
 
 import numpy as np
@@ -124,9 +123,7 @@ class LatentAgent(nn.Module):
             raise KeyError(f"optimizers differ: checkpoint has {sorted(state['optimizers'])}, "
                            f"agent has {sorted(optimizers)}")
         for name, opt in optimizers.items():
-            # torch's Optimizer.load_state_dict keeps same-device tensors as they are: copy them, or this
-            # agent would share (and see every in-place update of) the source's Adam moments.
-            opt.load_state_dict(copy.deepcopy(state["optimizers"][name]))
+            opt.load_state_dict(state["optimizers"][name])
 
     def diverged(self, limit: int) -> str | None:
         """The name of a module whose loss was non-finite `limit` times in a row."""

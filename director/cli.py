@@ -18,6 +18,7 @@ import re
 import sys
 
 from director import config as cfg
+from director.checkpoint import CheckpointError, StorageError
 
 DEFAULT_PRESETS = ("pinpad", "small")
 ALIASES = {"steps": "train.steps"}
@@ -137,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
     try:
         return COMMANDS[argv[0]](argv[1:])
+    except (StorageError, CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     except (cfg.ConfigError, ValueError) as error:
         from director.envs import EnvError
         if isinstance(error, (cfg.ConfigError, EnvError)):

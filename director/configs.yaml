@@ -155,6 +155,7 @@ bench_medium:
 
 # Tiny, for tests (spec §7.4; deter stays 1024 as in the reference).
 debug:
+  threads: 1
   env: {length: 100, restart: false, amount: 2, parallel: none}
   train: {eval_every: 300, log_every: 300, train_fill: 100, eval_fill: 100, train_every: 30, train_steps: 1}
   batch_size: 8

@@ -209,10 +209,11 @@ class Logger:
     def resume(self, step: int) -> int:
         """Continues a run from a checkpoint at `step`: drops later metric records; returns how many.
 
-        TensorBoard gets a new event file whose `purge_step` hides the old events after `step`.
+        TensorBoard gets a new event file whose `purge_step` hides the old events after `step`
+        (not needed for a fresh run: step 0 and no records).
         """
         dropped = self.jsonl.truncate_after(step)
-        if self.tensorboard:
+        if self.tensorboard and (step > 0 or dropped):
             self.tensorboard.close()
             self.tensorboard = TensorBoardOutput(self.logdir, purge_step=step + 1)
         return dropped

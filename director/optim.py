@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterable
 
 import torch
@@ -96,7 +97,9 @@ class Optimizer:
                 "scaler": self.scaler.state_dict() if self.scaler is not None else None}
 
     def load_state_dict(self, state: dict) -> None:
-        self.opt.load_state_dict(state["adam"])
+        # torch keeps same-device tensors of `state` as they are: copy them, or this optimiser would
+        # share (and see every in-place update of) another live optimiser's Adam moments.
+        self.opt.load_state_dict(copy.deepcopy(state["adam"]))
         self.steps, self.skipped = int(state["steps"]), int(state["skipped"])
         if self.scaler is not None and state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])

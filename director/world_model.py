@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from director import nets
@@ -137,12 +138,26 @@ class RSSM(nn.Module):
     def _dist(self, logit: torch.Tensor) -> OneHotDist:
         return OneHotDist(logit, self.unimix, event_dims=2)
 
+    def _sample(self, logit: torch.Tensor, sample: bool = True) -> torch.Tensor:
+        """Straight-through one-hot sample (or the mode) of logits [..., S, C] (spec §1.1).
+
+        The same as `OneHotDist(logit).rsample()`, without the distribution's
+        logsumexp normalisation, which showed up at ~17% of a world-model step.
+        """
+        if not sample:
+            return F.one_hot(logit.argmax(-1), self.classes).float()
+        probs = torch.softmax(logit, -1)
+        if self.unimix:
+            probs = (1 - self.unimix) * probs + self.unimix / self.classes
+        index = torch.multinomial(probs.reshape(-1, self.classes), 1).reshape(probs.shape[:-1])
+        return F.one_hot(index, self.classes).to(probs.dtype) + (probs - probs.detach())  # exact one-hot value
+
     def _logit(self, layer: nn.Linear, hidden: torch.Tensor) -> torch.Tensor:
         return layer(hidden).float().reshape(*hidden.shape[:-1], self.stoch, self.classes)
 
     def get_stoch(self, deter: torch.Tensor) -> torch.Tensor:
         """The prior's mode one-hot for a deter vector (initial state, goal decoding)."""
-        return self._dist(self._logit(self.img_stats, self.img_out(deter))).mode()
+        return self._sample(self._logit(self.img_stats, self.img_out(deter)), sample=False)
 
     def initial_state(self, batch: int | tuple) -> State:
         """learned2: deter = tanh(v), stoch = get_stoch(deter), logit = 0."""
@@ -157,31 +172,34 @@ class RSSM(nn.Module):
         x = self.img_in(torch.cat([stoch, action.to(stoch.dtype)], -1))
         deter = self.gru(x, prev["deter"])
         logit = self._logit(self.img_stats, self.img_out(deter))
-        dist = self._dist(logit)
-        return {"deter": deter, "stoch": dist.rsample() if sample else dist.mode(), "logit": logit}
+        return {"deter": deter, "stoch": self._sample(logit, sample), "logit": logit}
 
     def obs_step(self, prev: State, action: torch.Tensor, embed: torch.Tensor,
-                 is_first: torch.Tensor, sample: bool = True) -> tuple[State, State]:
-        """Posterior step; at `is_first` the previous state is the initial state and the action zero."""
+                 is_first: torch.Tensor, sample: bool = True, init: State | None = None
+                 ) -> tuple[State, State]:
+        """Posterior step; at `is_first` the previous state is the initial state and the action zero.
+
+        `init` is the initial state for this batch, if the caller already has it.
+        """
         keep = (1.0 - is_first.float())
-        init = self.initial_state(is_first.shape)
+        init = self.initial_state(is_first.shape) if init is None else init
         prev = {k: prev[k] * _expand(keep, prev[k]) + init[k] * _expand(1.0 - keep, init[k]) for k in prev}
         action = action * _expand(keep, action)
         prior = self.img_step(prev, action, sample)
         hidden = self.obs_out(torch.cat([prior["deter"], embed.to(prior["deter"].dtype)], -1))
         logit = self._logit(self.obs_stats, hidden)
-        dist = self._dist(logit)
-        post = {"deter": prior["deter"], "stoch": dist.rsample() if sample else dist.mode(), "logit": logit}
+        post = {"deter": prior["deter"], "stoch": self._sample(logit, sample), "logit": logit}
         return post, prior
 
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
                 state: State | None = None) -> tuple[State, State]:
         """Scan obs_step over T: embed [B, T, E], action [B, T, A], is_first [B, T] -> post, prior [B, T]."""
+        init = self.initial_state(embed.shape[0])  # the same for every step of the scan
         if state is None:
-            state = self.initial_state(embed.shape[0])
+            state = init
         posts, priors = [], []
         for t in range(embed.shape[1]):
-            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t])
+            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], init=init)
             posts.append(state)
             priors.append(prior)
         return _stack(posts, 1), _stack(priors, 1)

@@ -11,11 +11,17 @@ Envs run in worker processes (`parallel=True`) or in this process. A worker
 that crashes or does not answer within `timeout` seconds is restarted; the
 episode it was in is dropped (the restart is emitted as a reset transition, so
 the replay discards the unfinished episode) and counted in `stats()`.
+
+`state_dict()` holds the driver's counters and the policy's per-env state; after
+`load_state_dict` (resuming a run) every env starts a new episode with a seed
+mixed from the run's seed, its index and the restored counters, so a resumed
+run does not replay the episodes of its start.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import traceback
 from collections.abc import Callable
 from typing import Any
@@ -76,8 +82,9 @@ class EnvRunner:
         self.env = make()
         self.seed = seed
 
-    def reset(self) -> Transition:
-        obs, info = self.env.reset(seed=self.seed)
+    def reset(self, seed: int | None = None) -> Transition:
+        """Starts an episode; `seed` (or the seed given at construction, once) reseeds the env."""
+        obs, info = self.env.reset(seed=self.seed if seed is None else seed)
         self.seed = None  # later resets continue the env's own RNG stream
         return observation(obs, 0.0, True, False, False, info)
 
@@ -90,6 +97,8 @@ class EnvRunner:
 
 
 def _worker(conn, make, seed):
+    # Ctrl-C reaches the whole process group; the parent decides when its workers stop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         runner = EnvRunner(make, seed)
         conn.send(("ready", (runner.env.observation_space, runner.env.action_space)))
@@ -98,7 +107,7 @@ def _worker(conn, make, seed):
             if command == "close":
                 runner.close()
                 break
-            result = runner.reset() if command == "reset" else runner.step(payload)
+            result = runner.reset(payload) if command == "reset" else runner.step(payload)
             conn.send(("ok", result))
     except (KeyboardInterrupt, EOFError):
         pass
@@ -154,9 +163,13 @@ class ProcessEnv:
         except (BrokenPipeError, OSError):
             pass
         self.process.join(timeout=5)
+        self.kill()
+
+    def kill(self) -> None:
+        """Ends the worker at once (a crashed or hung one will not answer `close`)."""
         if self.process.is_alive():
             self.process.kill()
-            self.process.join(timeout=5)
+        self.process.join(timeout=5)
         self.conn.close()
 
 
@@ -170,7 +183,7 @@ class LocalEnv:
         self._result: Transition | None = None
 
     def send(self, command: str, payload: Any = None) -> None:
-        self._result = self.runner.reset() if command == "reset" else self.runner.step(payload)
+        self._result = self.runner.reset(payload) if command == "reset" else self.runner.step(payload)
 
     def receive(self) -> Transition:
         result, self._result = self._result, None
@@ -178,6 +191,8 @@ class LocalEnv:
 
     def close(self) -> None:
         self.runner.close()
+
+    kill = close
 
 
 class Driver:
@@ -203,6 +218,8 @@ class Driver:
         self.max_restarts = max_restarts
         self.restarts = 0
         self.dropped_episodes = 0
+        self.steps = 0  # vector steps taken
+        self._reseed: dict[int, int] = {}  # env index -> seed for its next reset
         self.envs = [self._start(i) for i in range(len(makers))]
         self.obs_space = self.envs[0].observation_space
         self.act_space = ActionSpace(self.envs[0].action_space)
@@ -235,6 +252,23 @@ class Driver:
         return {"driver/env_restarts": float(self.restarts),
                 "driver/dropped_episodes": float(self.dropped_episodes)}
 
+    def state_dict(self) -> dict[str, Any]:
+        """Counters and the policy's per-env state (tensors, tuples, dicts: fits weights_only loading)."""
+        return {"steps": self.steps, "restarts": self.restarts, "envs": len(self.envs),
+                "dropped_episodes": self.dropped_episodes, "policy_state": self.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores the counters and the policy state; every env then starts a freshly seeded episode.
+
+        The policy state is dropped when the number of envs changed (it is per env).
+        """
+        self.steps, self.restarts = int(state["steps"]), int(state["restarts"])
+        self.dropped_episodes = int(state["dropped_episodes"])
+        self.state = state["policy_state"] if int(state["envs"]) == len(self.envs) else None
+        self._obs = None
+        self._reseed = {i: int(np.random.SeedSequence([self.seed, i, self.restarts, self.steps])
+                               .generate_state(1)[0]) for i in range(len(self.envs))}
+
     def __call__(self, policy: Policy, steps: int = 0, episodes: int = 0) -> None:
         """Runs until `steps` vector steps (each steps every env once) or `episodes` finished."""
         step = episode = 0
@@ -256,7 +290,7 @@ class Driver:
         for i, env in enumerate(self.envs):
             try:
                 if needs_reset[i]:
-                    env.send("reset")
+                    env.send("reset", self._reseed.pop(i, None))
                 else:
                     env.send("step", self.act_space.to_env(actions[i]))
             except EnvCrashed as error:
@@ -285,16 +319,18 @@ class Driver:
                 callback(transition, i)
         self._obs = {key: np.stack([t[key] for t in transitions]) for key in transitions[0]
                      if not key.startswith("log_")}
+        self.steps += 1
         return int(sum(bool(t["is_last"]) for t in transitions))
 
     def _restart(self, index: int, error: Exception) -> None:
         if not (self.parallel and self.restart) or self.restarts >= self.max_restarts:
             raise RuntimeError(f"env {index} crashed and restarts are off or exhausted: {error}")
         print(f"[driver] env {index} crashed ({str(error).strip().splitlines()[-1]}); restarting it")
-        self.envs[index].close()
+        self.envs[index].kill()
         self.restarts += 1
         if self._obs is not None and not self._obs["is_last"][index]:
             self.dropped_episodes += 1
+        self._reseed.pop(index, None)  # the fresh worker has a seed of its own
         self.envs[index] = self._start(index)
 
     def close(self) -> None:

@@ -6,6 +6,17 @@ train replays with the random agent, `pretrain` updates, then act with the
 agent, one update every `train_every` env steps (summed over envs), logging
 every `log_every` and a checkpoint every `eval_every` env steps. Everything
 needed to continue is in the checkpoint; the replay reloads from disk.
+
+Checkpoint (`Trainer.state_dict`, spec §6 "a PyTorch port should save
+everything"): step and update counters, the `Every` clocks, the agent
+(`agent.state_dict()`: networks, optimiser moments and counters, normaliser
+statistics, AutoAdapt scales, slow-critic counters), the random agent's and
+both replays' numpy generators, torch's (and CUDA's) RNG state, the driver's
+counters and per-env policy state, the episode statistics, the metrics
+gathered since the last log line, and the config. Resuming drops the
+metrics.jsonl records after the checkpoint's step, so the file has every step
+once; the envs start new episodes (their internal state is not saved, and
+unfinished episodes never enter the replay).
 """
 
 from __future__ import annotations
@@ -14,6 +25,8 @@ import dataclasses
 import functools
 import pathlib
 import re
+import signal
+import threading
 import time
 from collections import defaultdict
 from typing import Any
@@ -24,13 +37,55 @@ import torch
 from director import checkpoint as ckpt
 from director.agent import RandomAgent, make_agent
 from director.envs import make_env
-from director.logger import JSONLOutput, Logger
+from director.logger import Logger, to_scalar
 from director.replay import Replay
 from director.run.driver import Driver
 
 
 class TrainingDiverged(RuntimeError):
     """Too many consecutive non-finite losses."""
+
+
+class RunFailed(SystemExit):
+    """A run stopped for a reason the user has to act on (diverged, disk full, bad checkpoint).
+
+    A SystemExit whose code is the message: `director train` prints it to stderr and
+    exits with status 1, without a traceback. The original error is its `__cause__`.
+    """
+
+
+class Interrupted(KeyboardInterrupt):
+    """Training stopped on SIGINT or SIGTERM after a whole step (with a checkpoint once training began)."""
+
+
+class StopSignals:
+    """Within `with`, the first SIGINT/SIGTERM only sets `signal`; the loop stops at the next whole step.
+
+    A second SIGINT interrupts at once. Handlers are installed only in the main thread.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+        self._previous = {}
+
+    def _handle(self, number: int, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = number
+        print(f"\n[train] {signal.Signals(number).name}: stopping after this step (Ctrl-C again: at once)",
+              flush=True)
 
 
 @dataclasses.dataclass
@@ -129,6 +184,14 @@ class EpisodeStats:
         return metrics
 
 
+def frame_with_goal(frame: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Env frame [H, W, C] uint8 and decoded goal [H, W, C'] in [0, 1] side by side -> [H, 2W, C] uint8."""
+    goal = (np.clip(goal, 0, 1) * 255).astype(np.uint8)
+    if goal.shape[-1] != frame.shape[-1]:
+        goal = np.broadcast_to(goal[..., :1], frame.shape)
+    return np.concatenate([frame, goal], axis=1)
+
+
 class VideoRecorder:
     """Keeps env 0's frames (and decoded goals) of one episode when a video is due."""
 
@@ -149,12 +212,8 @@ class VideoRecorder:
                 self.frames[f"episode/policy_{key}"].append(obs[key][0])
                 goal = outputs.get("log_goal")
                 if goal is not None and key == "image":
-                    frame = obs[key][0]
-                    goal = (np.clip(goal[0], 0, 1) * 255).astype(np.uint8)
-                    if goal.shape[-1] != frame.shape[-1]:
-                        goal = np.broadcast_to(goal[..., :1], frame.shape)
                     self.frames["episode/policy_image_with_goal"].append(
-                        np.concatenate([frame, goal], axis=1))
+                        frame_with_goal(obs[key][0], goal[0]))
         if obs["is_last"][0]:
             videos = {k: np.stack(v) for k, v in self.frames.items()}
             self.frames = None
@@ -177,6 +236,8 @@ class Trainer:
         self.extra_state = extra_state or {}
         self.step = 0
         self.updates = 0
+        self.nonfinite_updates = 0  # updates in which some optimiser skipped a non-finite loss
+        self.logged_step = -1       # step of the last metrics record
         self.should_train = Every(settings.train_every)
         self.should_log = Every(settings.log_every)
         self.should_save = Every(settings.eval_every)
@@ -187,18 +248,27 @@ class Trainer:
         self.last_batch = None
         self._mode = "prefill"
         self._timer = (time.time(), 0)
+        self._stop = StopSignals()  # installed while `run` runs
         driver.on_step(self._on_step)
 
     # --- checkpoints ------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         return {
-            "step": self.step, "updates": self.updates,
+            "step": self.step, "updates": self.updates, "nonfinite_updates": self.nonfinite_updates,
+            "logged_step": self.logged_step,
             "every": {name: getattr(self, name).last for name in
                       ("should_train", "should_log", "should_save", "should_video")},
             "agent": self.agent.state_dict(),
             "random_agent": self.random_agent.state_dict(),
             "replay": self.replay.state_dict(),
+            "eval_replay": self.eval_replay.state_dict() if self.eval_replay is not None else None,
+            "driver": self.driver.state_dict(),
+            "episodes": {"achievements": dict(self.episodes.achievements),
+                         "episodes_with_achievements": self.episodes.episodes_with_achievements},
+            "pending": {key: [s for s in map(to_scalar, values) if s is not None]
+                        for key, values in self.pending.items()},
             "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             **self.extra_state,
         }
 
@@ -209,23 +279,65 @@ class Trainer:
         ckpt.load_into(self.agent, state["agent"], "agent")
         self.random_agent.load_state_dict(state["random_agent"])
         self.replay.load_state_dict(state["replay"])
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+        # Entries added after the first release; a checkpoint without them resumes with defaults.
+        self.nonfinite_updates = int(state.get("nonfinite_updates", 0))
+        self.logged_step = int(state.get("logged_step", self.step))
+        if self.eval_replay is not None and state.get("eval_replay") is not None:
+            self.eval_replay.load_state_dict(state["eval_replay"])
+        if "driver" in state:
+            self.driver.load_state_dict(state["driver"])
+        episodes = state.get("episodes", {})
+        self.episodes.achievements.update(episodes.get("achievements", {}))
+        self.episodes.episodes_with_achievements = int(episodes.get("episodes_with_achievements", 0))
+        self.pending = defaultdict(list, {k: list(v) for k, v in state.get("pending", {}).items()})
+        cuda_rng = state.get("cuda_rng")
+        if cuda_rng is not None and torch.cuda.is_available() and len(cuda_rng) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all([s.cpu() for s in cuda_rng])
 
     def save(self) -> pathlib.Path:
         return self.checkpoints.save(self.step, self.state_dict())
 
     def restore(self) -> bool:
-        path = self.checkpoints.latest()
-        if path is None:
-            return False
-        self.load_state_dict(ckpt.load(path))
-        dropped = JSONLOutput(self.logger.logdir).truncate_after(self.step)
-        print(f"[train] resumed from {path.name} at step {self.step:,}"
-              + (f" ({dropped} metric records after it dropped)" if dropped else ""))
-        return True
+        """Loads the newest readable checkpoint, if any, and drops the metric records after its step.
+
+        Without a checkpoint every record is dropped: they belong to a run that died before
+        its first checkpoint and whose steps are about to be taken again.
+        """
+        found = self.checkpoints.load_latest(map_location=getattr(self.agent, "device", "cpu"))
+        if found is not None:
+            path, state = found
+            self.load_state_dict(state)
+        dropped = self.logger.resume(self.step)
+        if found is not None:
+            print(f"[train] resumed from {path.name} at step {self.step:,}"
+                  + (f" ({dropped} metric records after it dropped)" if dropped else ""))
+        elif dropped:
+            print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
+        return found is not None
 
     # --- the loop ---------------------------------------------------------
     def run(self) -> None:
+        """Prefills, trains to `settings.steps` and saves; on SIGINT/SIGTERM saves and raises Interrupted."""
+        with StopSignals() as self._stop:
+            self._run()
+
+    def _stop_if_asked(self) -> None:
+        """After a signal: saves (once training began), prints what happened and raises Interrupted."""
+        if self._stop.signal is None:
+            return
+        name = signal.Signals(self._stop.signal).name
+        if self._mode == "train":
+            path = self.save()
+            self.logger.flush()
+            message = f"stopped by {name} at step {self.step:,}; saved {path}; the same command continues"
+        else:  # a checkpoint now would make the resumed run skip the rest of the prefill
+            message = (f"stopped by {name} at step {self.step:,} while prefilling, before the first "
+                       f"checkpoint; the same command starts again")
+        print(f"[train] {message}", flush=True)
+        raise Interrupted(message)
+
+    def _run(self) -> None:
         resumed = self.restore()
         print(f"[train] replay holds {self.replay.episodes} episodes, {self.replay.steps:,} steps")
         self._prefill_eval()
@@ -233,13 +345,15 @@ class Trainer:
             self._prefill()
             for _ in range(self.settings.pretrain if self.replay.episodes else 0):
                 self._train_once()
+            self.driver.state = None  # envs continue their episodes under the agent
         self._mode = "train"
         policy = self._policy("train")
-        self.driver.state = None  # envs continue their episodes under the agent
         while self.step < self.settings.steps:
+            self._stop_if_asked()
             self.driver.step(policy)
             self._after_vector_step()
-        self._log()
+        if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
+            self._log()
         self.save()
         self.logger.flush()
 
@@ -263,6 +377,7 @@ class Trainer:
         self._mode = "prefill"
         policy = self._policy("prefill")
         while (self.step < fill or not self.replay.episodes) and self.step < self.settings.steps:
+            self._stop_if_asked()
             self.driver.step(policy)
             self._after_vector_step()
 
@@ -277,6 +392,7 @@ class Trainer:
         self.driver.reset()
         steps = 0
         while steps < self.settings.eval_fill or not self.eval_replay.episodes:
+            self._stop_if_asked()
             self.driver.step(policy)
             steps += len(self.driver)
             if steps > 100 * max(self.settings.eval_fill, 1000):
@@ -299,8 +415,13 @@ class Trainer:
 
     def _train_once(self) -> None:
         batch = self.replay.sample(self.settings.batch_size)
+        before = optimizer_counters(self.agent)
         metrics = self.agent.train(batch)
         self.updates += 1
+        after = optimizer_counters(self.agent)
+        # An optimiser that skipped its step in this update has a changed counter pair with skipped > 0.
+        if any(count != before.get(name) and count[1] > 0 for name, count in after.items()):
+            self.nonfinite_updates += 1
         self.last_batch = batch
         for key, value in metrics.items():
             self.pending[f"train/{key}"].append(value)
@@ -321,7 +442,6 @@ class Trainer:
             self.save()
 
     def _log(self) -> None:
-        from director.logger import to_scalar
         metrics: dict[str, Any] = {}
         for key, values in self.pending.items():
             scalars = [to_scalar(v) for v in values]
@@ -343,7 +463,17 @@ class Trainer:
         metrics.update({f"replay/{k}": v for k, v in self.replay.stats().items()})
         metrics.update(self.driver.stats())
         metrics["train/updates"] = self.updates
+        metrics["train/nonfinite_updates"] = self.nonfinite_updates
         self.logger.log(self.step, metrics)
+        self.logged_step = self.step
+
+
+def optimizer_counters(agent) -> dict[str, tuple[int, int]]:
+    """{module path: (applied steps, consecutive skipped steps)} of the agent's optimisers ({} if none)."""
+    optimizers = getattr(agent, "optimizers", None)
+    if optimizers is None:
+        return {}
+    return {name: (opt.steps, opt.skipped) for name, opt in optimizers().items()}
 
 
 # ---------------------------------------------------------------------------
@@ -382,25 +512,48 @@ def make_driver(config, amount: int | None = None) -> Driver:
 
 
 def train(config, logdir: pathlib.Path) -> None:
+    """Trains (or resumes) the run in `logdir`.
+
+    Raises RunFailed (message, exit status 1, no traceback) when training diverged,
+    the logdir cannot be written (full disk, permissions) or a checkpoint does not fit.
+    """
+    try:
+        _train(config, pathlib.Path(logdir))
+    except (TrainingDiverged, ckpt.StorageError, ckpt.CheckpointError) as error:
+        raise RunFailed(f"error: {error}") from error
+
+
+def _train(config, logdir: pathlib.Path) -> None:
     setup_torch(config)
     settings = Settings.from_config(config)
     logger = Logger(logdir, total_steps=settings.steps)
-    driver = make_driver(config)
     try:
-        replay = Replay(logdir / "replay", config.replay.size, config.replay.chunk, seed=config.seed,
-                        prio_starts=config.replay.prio_starts, prio_ends=config.replay.prio_ends)
-        replay.load()
-        eval_replay = None
-        if settings.eval_fill > 0:
-            eval_replay = Replay(logdir / "eval_replay", max(settings.eval_fill * 10, 100000),
-                                 config.replay.chunk, seed=config.seed + 1)
-            eval_replay.load()
-        agent = make_agent(config, driver.obs_space, driver.act_space)
-        random_agent = RandomAgent(driver.act_space, config.seed)
-        checkpoints = ckpt.CheckpointDir(logdir / "checkpoints", config.train.keep_checkpoints)
-        trainer = Trainer(agent, replay, driver, logger, checkpoints, settings, random_agent,
-                          eval_replay, extra_state={"config": config.to_dict()})
-        trainer.run()
+        removed = ckpt.remove_partial_writes(logdir)
+        if removed:
+            print(f"[train] removed {len(removed)} partial file(s) that an interrupted write left behind")
+        driver = make_driver(config)
+        try:
+            trainer = build_trainer(config, logdir, settings, logger, driver)
+            trainer.run()
+        finally:
+            driver.close()
     finally:
-        driver.close()
         logger.close()
+
+
+def build_trainer(config, logdir: pathlib.Path, settings: Settings, logger: Logger,
+                  driver: Driver) -> Trainer:
+    """The replays (reloaded from `logdir`), agents and checkpoint folder around a built driver."""
+    replay = Replay(logdir / "replay", config.replay.size, config.replay.chunk, seed=config.seed,
+                    prio_starts=config.replay.prio_starts, prio_ends=config.replay.prio_ends)
+    replay.load()
+    eval_replay = None
+    if settings.eval_fill > 0:
+        eval_replay = Replay(logdir / "eval_replay", max(settings.eval_fill * 10, 100000),
+                             config.replay.chunk, seed=config.seed + 1)
+        eval_replay.load()
+    agent = make_agent(config, driver.obs_space, driver.act_space)
+    random_agent = RandomAgent(driver.act_space, config.seed)
+    checkpoints = ckpt.CheckpointDir(logdir / "checkpoints", config.train.keep_checkpoints)
+    return Trainer(agent, replay, driver, logger, checkpoints, settings, random_agent,
+                   eval_replay, extra_state={"config": config.to_dict()})

@@ -1,0 +1,205 @@
+"""`director eval`: run a trained agent for N episodes with mode actions and report its return.
+
+    director eval --logdir X [--checkpoint FILE] [--episodes N] [--video] [--task T]
+                  [--greedy-manager] [--device D] [--seed S]
+
+Loads `X/config.yaml` (or the config inside the checkpoint) and the newest
+checkpoint of `X/checkpoints/` (or FILE) onto the requested device, whatever
+device it was trained on, builds fresh envs in this process and runs the
+agent with `policy(obs, state, mode='eval')`. The Director manager still
+samples its goals, as in the reference, unless `--greedy-manager`
+(config `greedy_manager: true`).
+
+Writes `X/eval/summary.json` (returns, lengths, mean, std, checkpoint, step)
+and with `--video` one MP4 per episode, `X/eval/episode_<i>.mp4`: the env
+frame, and the decoded goal next to it when the policy outputs `log_goal`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from typing import Any
+
+import numpy as np
+import torch
+
+from director import checkpoint as ckpt
+from director import config as cfg
+from director.run.train import frame_with_goal, make_driver, resolve_device
+
+
+class EpisodeCollector:
+    """Gathers whole episodes from what the policy sees: returns, lengths and (optionally) frames.
+
+    Env i contributes its first `quotas[i]` episodes that start after collection began, so
+    short episodes are not over-represented when envs run in parallel. `add(obs, outputs)` takes
+    the policy's inputs `obs` ([N, ...], with reward, is_first, is_last) and outputs (`log_goal`
+    [N, H, W, C] in [0, 1] when present).
+    """
+
+    def __init__(self, quotas: list[int], video_key: str | None = None):
+        self.quotas = list(quotas)
+        self.video_key = video_key
+        self.current: dict[int, dict[str, Any]] = {}
+        self.episodes: list[dict[str, Any]] = []  # in order of completion
+
+    @property
+    def done(self) -> bool:
+        return not any(self.quotas)
+
+    def add(self, obs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> None:
+        for i in range(len(obs["is_first"])):
+            if obs["is_first"][i] and self.quotas[i] > 0:
+                self.current[i] = {"rewards": [], "frames": []}
+            episode = self.current.get(i)
+            if episode is None:
+                continue
+            episode["rewards"].append(float(obs["reward"][i]))
+            if self.video_key is not None:
+                frame = obs[self.video_key][i]
+                if "log_goal" in outputs:
+                    frame = frame_with_goal(frame, outputs["log_goal"][i])
+                episode["frames"].append(frame)
+            if obs["is_last"][i]:
+                del self.current[i]
+                self.quotas[i] -= 1
+                rewards = np.asarray(episode["rewards"])
+                # Same definitions as the training episode metrics (spec §6).
+                self.episodes.append({"return": float(rewards.sum()), "length": len(rewards) - 1,
+                                      "frames": episode["frames"]})
+
+
+def split_quota(episodes: int, envs: int) -> list[int]:
+    """Episodes per env: as even as possible, the first envs take the remainder."""
+    return [episodes // envs + (i < episodes % envs) for i in range(envs)]
+
+
+def load_run(logdir: pathlib.Path, checkpoint: pathlib.Path | None, device: torch.device
+             ) -> tuple[cfg.Config, dict[str, Any], pathlib.Path]:
+    """(config, checkpoint state on `device`, checkpoint path) of the run in `logdir`."""
+    if checkpoint is None:
+        checkpoint = ckpt.CheckpointDir(logdir / "checkpoints").latest()
+        if checkpoint is None:
+            raise ckpt.CheckpointError(f"no checkpoint in {logdir / 'checkpoints'}; train the run first "
+                                       f"(director train --logdir {logdir}) or pass --checkpoint FILE")
+    state = ckpt.load(checkpoint, map_location=device)
+    config_path = logdir / "config.yaml"
+    if config_path.exists():
+        config = cfg.Config.load(config_path)
+    elif "config" in state:
+        config = cfg.defaults().update(state["config"], source=f"the config inside {checkpoint}")
+    else:
+        raise cfg.ConfigError(f"{config_path} does not exist and {checkpoint} holds no config")
+    return config, state, checkpoint
+
+
+def build_agent(config: cfg.Config, state: dict[str, Any], amount: int):
+    """(agent with the checkpoint's weights, driver of `amount` in-process envs) for `config`."""
+    from director.agent import make_agent
+    driver = make_driver(config.update({"env.parallel": "none"}), amount=amount)
+    try:
+        agent = make_agent(config, driver.obs_space, driver.act_space)
+        ckpt.load_into(agent, state["agent"], "agent")
+    except BaseException:
+        driver.close()
+        raise
+    return agent, driver
+
+
+def run_episodes(agent, driver, episodes: int, video_key: str | None) -> list[dict[str, Any]]:
+    """Runs `episodes` episodes with mode actions; returns them in order of completion."""
+    collector = EpisodeCollector(split_quota(episodes, len(driver)), video_key)
+
+    def act(obs, state):
+        outputs, state = agent.policy(obs, state, "eval")
+        collector.add(obs, outputs)
+        return outputs["action"], state
+
+    driver.reset()
+    while not collector.done:
+        driver.step(act)
+    return collector.episodes
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="director eval", description="Evaluate a trained agent.")
+    parser.add_argument("--logdir", required=True, type=pathlib.Path, help="the run's folder")
+    parser.add_argument("--checkpoint", type=pathlib.Path, default=None,
+                        help="checkpoint file (default: the newest in LOGDIR/checkpoints)")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
+    parser.add_argument("--video", action="store_true", help="write one MP4 per episode to LOGDIR/eval/")
+    parser.add_argument("--task", default=None, help="evaluate on another task with the same spaces")
+    parser.add_argument("--greedy-manager", action="store_true",
+                        help="Director: the manager takes its mode goal (config greedy_manager: true)")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the eval envs and of sampling (default: the run's seed + 1)")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    return args
+
+
+def evaluate(args: argparse.Namespace) -> dict[str, Any]:
+    """Runs the evaluation described by parsed arguments; returns the summary it wrote."""
+    try:
+        device = resolve_device(args.device)
+    except RuntimeError as error:  # no CUDA, or a name torch does not know
+        raise cfg.ConfigError(f"--device {args.device}: {error}; accepted: auto, cpu, cuda, cuda:N") from None
+    logdir = args.logdir
+    config, state, path = load_run(logdir, args.checkpoint, device)
+    step = int(state.get("step", 0))
+    seed = args.seed if args.seed is not None else config.seed + 1
+    overrides: dict[str, Any] = {"device": str(device), "seed": seed}
+    if args.task:
+        overrides["task"] = args.task
+    if args.greedy_manager:
+        overrides["greedy_manager"] = True
+    config = config.update(overrides, source="director eval")
+    torch.manual_seed(seed)
+    agent, driver = build_agent(config, state, amount=min(args.episodes, config.env.amount))
+    try:
+        keys = [k for k in config.train.log_keys_video if k in driver.obs_space.spaces]
+        key = keys[0] if args.video and keys else None
+        if args.video and key is None:
+            print(f"[eval] the env has none of the video keys {config.train.log_keys_video}; no video")
+        episodes = run_episodes(agent, driver, args.episodes, key)
+    finally:
+        driver.close()
+    returns = [e["return"] for e in episodes]
+    lengths = [e["length"] for e in episodes]
+    out = logdir / "eval"
+    videos = []
+    if key is not None:
+        from director.logger import write_mp4
+        for i, episode in enumerate(episodes):
+            video = out / f"episode_{i:03d}.mp4"
+            write_mp4(video, np.stack(episode["frames"]))
+            videos.append(str(video))
+    summary = {
+        "agent": config.agent, "task": config.task, "checkpoint": str(path), "step": step,
+        "episodes": len(returns), "returns": returns, "lengths": lengths,
+        "mean": float(np.mean(returns)), "std": float(np.std(returns)),  # std over episodes, ddof 0
+        "mean_length": float(np.mean(lengths)), "greedy_manager": bool(config.greedy_manager),
+        "seed": seed, "device": str(device), "videos": videos,
+    }
+    ckpt.atomic_write_bytes(out / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
+    print(f"[eval] {config.agent} on {config.task}, {path.name} (step {step:,}): "
+          f"return {summary['mean']:.4g} ± {summary['std']:.4g} (mean ± std over {len(returns)} episodes), "
+          f"length {summary['mean_length']:.4g}")
+    print(f"[eval] wrote {out / 'summary.json'}" + (f" and {len(videos)} videos" if videos else ""))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    from director.envs import EnvError
+    args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        evaluate(args)
+    except (ckpt.CheckpointError, ckpt.StorageError, cfg.ConfigError, EnvError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0

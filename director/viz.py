@@ -1,0 +1,257 @@
+"""`director viz`: learning curves of one or more runs and the latest goal report as pictures.
+
+    director viz --logdir X [Y ...] [--metric episode/score] [--out FILE] [--bins N]
+
+Curves: the metric's values from each run's `metrics.jsonl` against the env
+step, written as PNG and SVG (`FILE` with both suffixes; default
+`<first logdir>/viz/<metric>.png`). Runs whose configs are equal except for
+`seed` and `logdir` form one group, drawn as the mean over its runs with a
+band of ± one standard error, after averaging each run within the bins of a
+common step grid; a group of one run is drawn as its raw values.
+
+Goal strips: Director's report videos (`report/task_impl_<proposal>_image`
+and `eval/...`, written as `X/videos/<name>_<step>.mp4`) hold frames
+[T, 3H, S·W, C] whose rows are the decoded start state, the goal and the
+worker's imagined rollout for S samples side by side (spec §3.9). The latest
+video of each name becomes `X/viz/goals_<name>.png`: one row per sample,
+columns start | goal | rollout at a few evenly spaced times ending at the last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import pathlib
+import re
+import sys
+
+import numpy as np
+
+from director import checkpoint as ckpt
+from director.config import load_yaml
+from director.logger import encode_png, read_metrics
+
+GROUP_IGNORES = ("seed", "logdir")  # config keys in which runs of one group may differ
+GOAL_VIDEO = re.compile(r"^(?P<name>(?:report|eval)_.*task_impl.*)_(?P<step>\d+)\.mp4$")
+
+
+@dataclasses.dataclass
+class Run:
+    logdir: pathlib.Path
+    config: dict | None   # flat dotted config, None when the run has no config.yaml
+    records: list[dict]
+
+    @property
+    def name(self) -> str:
+        return self.logdir.name or str(self.logdir)
+
+    def curve(self, metric: str) -> tuple[np.ndarray, np.ndarray]:
+        """(steps [K], values [K]) of the records that hold a finite value of `metric`."""
+        points = [(r["step"], r[metric]) for r in self.records
+                  if isinstance(r.get(metric), (int, float)) and np.isfinite(r[metric])]
+        steps, values = zip(*points) if points else ((), ())
+        return np.asarray(steps, np.float64), np.asarray(values, np.float64)
+
+    def metrics(self) -> list[str]:
+        return sorted({k for r in self.records for k in r if k != "step"})
+
+
+def load_run(logdir: str | pathlib.Path) -> Run:
+    from director.config import flatten
+    logdir = pathlib.Path(logdir)
+    path = logdir / "metrics.jsonl"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist; is {logdir} a director logdir?")
+    config_path = logdir / "config.yaml"
+    config = flatten(load_yaml(config_path)) if config_path.exists() else None
+    return Run(logdir, config, read_metrics(path))
+
+
+def group_runs(runs: list[Run]) -> list[list[Run]]:
+    """Runs grouped by their config without `seed` and `logdir`, in order of first appearance."""
+    groups: list[tuple[dict | None, list[Run]]] = []
+    for run in runs:
+        key = None if run.config is None else {k: v for k, v in run.config.items() if k not in GROUP_IGNORES}
+        for group_key, members in groups:
+            if key is not None and group_key == key:
+                members.append(run)
+                break
+        else:
+            groups.append((key, [run]))
+    return [members for _, members in groups]
+
+
+def binned_mean_se(curves: list[tuple[np.ndarray, np.ndarray]], bins: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean ± standard error over runs on a common step grid.
+
+    Each run's values [K] are averaged within `bins` equal bins of [0, largest step of all runs]
+    (a bin includes its left edge; the last one also its right edge). Returns (bin centres [bins],
+    mean over the runs with a value in the bin [bins], standard error std(ddof=1)/sqrt(n) [bins],
+    n [bins]); the mean is NaN where n = 0 and the standard error where n < 2.
+    """
+    top = max((steps.max() for steps, _ in curves if len(steps)), default=0.0)
+    edges = np.linspace(0.0, max(top, 1.0), bins + 1)
+    per_run = np.full((len(curves), bins), np.nan)
+    for row, (steps, values) in enumerate(curves):
+        index = np.clip(np.searchsorted(edges, steps, side="right") - 1, 0, bins - 1)
+        sums = np.bincount(index, values, minlength=bins)
+        counts = np.bincount(index, minlength=bins)
+        per_run[row, counts > 0] = sums[counts > 0] / counts[counts > 0]
+    n = np.sum(~np.isnan(per_run), axis=0)
+    safe = np.where(np.isnan(per_run), 0.0, per_run)
+    mean = np.where(n > 0, safe.sum(0) / np.maximum(n, 1), np.nan)
+    squares = np.where(np.isnan(per_run), 0.0, (per_run - mean) ** 2).sum(0)
+    se = np.where(n > 1, np.sqrt(squares / np.maximum(n - 1, 1)) / np.sqrt(np.maximum(n, 1)), np.nan)
+    return (edges[:-1] + edges[1:]) / 2, mean, se, n
+
+
+def group_labels(groups: list[list[Run]]) -> list[str]:
+    """A legend label per group: the config values that tell the groups apart, else the run names."""
+    configs = [g[0].config or {} for g in groups]
+    keys = sorted({k for c in configs for k in c if k not in GROUP_IGNORES})
+    differing = [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]
+    labels = []
+    for group, config in zip(groups, configs):
+        if differing and group[0].config is not None:
+            label = ", ".join(f"{k}={config.get(k)}" for k in differing[:3])
+            label += ", ..." if len(differing) > 3 else ""
+        else:
+            label = group[0].name if len(group) == 1 else " + ".join(r.name for r in group[:2])
+        if len(group) > 1:
+            label += f" ({len(group)} seeds)"
+        labels.append(label)
+    return labels
+
+
+def plot_curves(runs: list[Run], metric: str, out: pathlib.Path, bins: int = 50) -> list[pathlib.Path]:
+    """Writes `out` as .png and .svg; returns both paths."""
+    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: no global figure state, Agg canvas
+    groups = group_runs(runs)
+    figure = Figure(figsize=(7, 4.2), layout="constrained")
+    axes = figure.add_subplot()
+    for index, (group, label) in enumerate(zip(groups, group_labels(groups))):
+        color = f"C{index % 10}"
+        curves = [run.curve(metric) for run in group]
+        if len(group) == 1:
+            steps, values = curves[0]
+            axes.plot(steps, values, color=color, label=label, linewidth=1.2)
+            continue
+        centres, mean, se, n = binned_mean_se(curves, bins)
+        keep = n > 0  # bins without a value are bridged, not drawn as gaps
+        centres, mean, se = centres[keep], mean[keep], np.nan_to_num(se[keep])
+        axes.plot(centres, mean, color=color, label=label, linewidth=1.5)
+        axes.fill_between(centres, mean - se, mean + se, color=color, alpha=0.25, linewidth=0)
+    axes.set_xlabel("env step")
+    axes.set_ylabel(metric)
+    axes.grid(alpha=0.3)
+    axes.legend(loc="best", fontsize="small")
+    if any(len(g) > 1 for g in groups):
+        axes.set_title("mean ± standard error over seeds", fontsize="small")
+    paths = []
+    with matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG keeps its text as text
+        for suffix in (".png", ".svg"):
+            buffer = io.BytesIO()
+            figure.savefig(buffer, format=suffix[1:], dpi=150)
+            path = out.with_suffix(suffix)
+            ckpt.atomic_write_bytes(path, buffer.getvalue())
+            paths.append(path)
+    return paths
+
+
+def latest_goal_videos(logdir: pathlib.Path) -> dict[str, pathlib.Path]:
+    """{video name: newest file} of the goal report videos under `logdir/videos/`."""
+    latest: dict[str, tuple[int, pathlib.Path]] = {}
+    folder = logdir / "videos"
+    for path in sorted(folder.glob("*.mp4")) if folder.is_dir() else []:
+        match = GOAL_VIDEO.match(path.name)
+        if match:
+            step = int(match.group("step"))
+            if match.group("name") not in latest or step > latest[match.group("name")][0]:
+                latest[match.group("name")] = (step, path)
+    return {name: path for name, (_, path) in sorted(latest.items())}
+
+
+def goal_strip(frames: np.ndarray, height: int, width: int, rollout_frames: int = 4) -> np.ndarray:
+    """Goal report video [T, 3·height, S·width, C] -> strip [S·height, (2 + k)·width, C].
+
+    Row j is sample j: its start | goal | rollout at k = min(rollout_frames, T) evenly spaced
+    times, the last one at T − 1. The start and goal rows are taken from frame 0.
+    """
+    steps, rows, cols, _ = frames.shape
+    if rows != 3 * height or cols % width:
+        raise ValueError(f"goal video frames are {rows}x{cols}; expected 3 rows of {height} pixels "
+                         f"(start, goal, rollout) and a width that is a multiple of {width}")
+    if rollout_frames >= steps:
+        times = np.arange(steps)
+    else:  # k evenly spaced times in (0, T − 1], the last one T − 1
+        times = np.unique(np.linspace(0, steps - 1, rollout_frames + 1)[1:].round().astype(int))
+    samples = []
+    for j in range(cols // width):
+        column = slice(j * width, (j + 1) * width)
+        tiles = [frames[0, :height, column], frames[0, height:2 * height, column]]
+        tiles += [frames[t, 2 * height:, column] for t in times]
+        samples.append(np.concatenate(tiles, axis=1))
+    return np.concatenate(samples, axis=0)
+
+
+def write_goal_strips(run: Run, out_dir: pathlib.Path, rollout_frames: int = 4) -> list[pathlib.Path]:
+    import imageio.v3 as iio
+    videos = latest_goal_videos(run.logdir)
+    if not videos:
+        print(f"[viz] {run.logdir} has no goal report videos (videos/report_task_impl_*.mp4, written by "
+              f"the director agent); no goal strip")
+        return []
+    size = (run.config or {}).get("env.size")
+    paths = []
+    for name, video in videos.items():
+        frames = iio.imread(video)  # [T, 3H, S·W, C]
+        height = frames.shape[1] // 3
+        width = int(size[1] * height / size[0]) if size else height
+        strip = goal_strip(frames, height, width, rollout_frames)
+        path = out_dir / f"goals_{name}.png"
+        ckpt.atomic_write_bytes(path, encode_png(strip))
+        print(f"[viz] {path}: start | goal | rollout (rows: samples) from {video.name}")
+        paths.append(path)
+    return paths
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="director viz", description="Learning curves and goal strips.")
+    parser.add_argument("--logdir", nargs="+", required=True, type=pathlib.Path, help="one or more runs")
+    parser.add_argument("--metric", default="episode/score", help="metric to plot (default episode/score)")
+    parser.add_argument("--out", type=pathlib.Path, default=None,
+                        help="curve file; written as .png and .svg (default <first logdir>/viz/<metric>.png)")
+    parser.add_argument("--bins", type=int, default=50, help="step bins for the mean over seeds (default 50)")
+    parser.add_argument("--rollout-frames", type=int, default=4, help="rollout frames per goal strip row")
+    args = parser.parse_args(argv)
+    if args.bins < 1 or args.rollout_frames < 1:
+        parser.error("--bins and --rollout-frames must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        runs = [load_run(logdir) for logdir in args.logdir]
+    except FileNotFoundError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    with_metric = [run for run in runs if len(run.curve(args.metric)[0])]
+    for run in runs:
+        if run not in with_metric:
+            print(f"[viz] {run.logdir} has no values of '{args.metric}'; "
+                  f"its metrics include: {', '.join(run.metrics()[:12]) or 'none'}")
+    try:
+        if with_metric:
+            out = args.out or args.logdir[0] / "viz" / (re.sub(r"[^\w-]+", "_", args.metric) + ".png")
+            for path in plot_curves(with_metric, args.metric, out, args.bins):
+                print(f"[viz] {path}")
+        for run in runs:
+            write_goal_strips(run, run.logdir / "viz", args.rollout_frames)
+    except ckpt.StorageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    return 0 if with_metric else 2

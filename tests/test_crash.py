@@ -1,0 +1,494 @@
+"""Crash safety: SIGKILL and resume, complete checkpoints, divergence, full or read-only disks,
+crashing and hanging env workers.
+
+The env classes below run inside forkserver workers, which import this module; its top-level
+imports are kept light (no torch) so that a worker starts quickly. The tests import the rest.
+"""
+
+import contextlib
+import errno
+import functools
+import json
+import os
+import pathlib
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from director.run.driver import Driver
+
+TESTS = pathlib.Path(__file__).resolve().parent
+ROOT = TESTS.parent
+
+
+# --------------------------------------------------------------------------- test envs
+
+class FlakyEnv(gym.Env):
+    """8x8 frames, 2 actions, episodes of `length` steps; misbehaves once at step `fail_at`.
+
+    `mode`: 'raise' (an exception), 'exit' (the worker process dies), 'hang' (sleeps far past any
+    timeout). The marker file makes only the first worker misbehave, not its replacement.
+    """
+
+    observation_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (8, 8, 3), np.uint8)})
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self, marker=None, fail_at=3, mode="raise", length=10):
+        self.marker, self.fail_at, self.mode, self.length = marker, fail_at, mode, length
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return {"image": np.zeros((8, 8, 3), np.uint8)}, {}
+
+    def step(self, action):
+        self.t += 1
+        if self.marker is not None and self.t == self.fail_at and not os.path.exists(self.marker):
+            pathlib.Path(self.marker).touch()
+            if self.mode == "raise":
+                raise RuntimeError("FlakyEnv failed on purpose")
+            if self.mode == "exit":
+                os._exit(3)
+            time.sleep(600)
+        image = np.full((8, 8, 3), self.t, np.uint8)
+        return {"image": image}, 1.0, False, self.t >= self.length, {}
+
+
+class NanReward(gym.Wrapper):
+    """Pin Pad whose rewards are NaN: every world-model loss is non-finite."""
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        return obs, float("nan"), terminated, truncated, info
+
+
+def make_nan_env(task, **options):
+    from director.envs import pinpad
+    return NanReward(pinpad.make("pinpad_three", **{k: v for k, v in options.items() if k == "size"}))
+
+
+def register_test_envs():
+    """Registers the task `test_nan_reward` (used in-process: env.parallel none)."""
+    from director.envs import Suite, register
+    register(Suite(name="test_nan", pattern="test_nan_reward", factory="test_crash:make_nan_env",
+                   tasks=("test_nan_reward",)))
+
+
+# --------------------------------------------------------------------------- helpers
+
+def debug_config(logdir, **overrides):
+    from director import config as cfg
+    values = {"agent": "dreamer", "task": "pinpad_three", "device": "cpu", "threads": 1,
+              "logdir": str(logdir), "env.length": 20, "train.train_fill": 40, "train.eval_fill": 20,
+              "train.train_every": 10, "train.log_every": 20, "train.eval_every": 40, "train.steps": 80}
+    values.update(overrides)
+    return cfg.build(["pinpad", "debug"], values)
+
+
+def build(config, logdir):
+    from director.logger import Logger
+    from director.run.train import Settings, build_trainer, make_driver, setup_torch
+    setup_torch(config)
+    logger = Logger(logdir, terminal=False, tensorboard=False, videos=False)
+    return build_trainer(config, logdir, Settings.from_config(config), logger, make_driver(config))
+
+
+def assert_same(a, b, where="state"):
+    """Nested dicts/lists/tuples of tensors, arrays and plain values are equal."""
+    import torch
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            assert_same(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True, msg=where)
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b, err_msg=where)
+    else:
+        assert a == b, where
+
+
+def check_logdir(logdir, allow_cut_last_line=False):
+    """No file of the run is truncated or corrupt; returns (metric steps, checkpoint steps)."""
+    import torch
+
+    from director import config as cfg
+    cfg.Config.load(logdir / "config.yaml")
+    lines = (logdir / "metrics.jsonl").read_text().splitlines()
+    records = []
+    for i, line in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            assert allow_cut_last_line and i == len(lines) - 1, f"metrics.jsonl line {i + 1} is corrupt"
+    steps = [r["step"] for r in records]
+    assert all(b > a for a, b in zip(steps, steps[1:])), f"metric steps do not strictly increase: {steps}"
+    for folder in ("replay", "eval_replay"):
+        for path in (logdir / folder).glob("[!.]*.npz"):
+            with np.load(path) as episode:
+                lengths = {key: len(episode[key]) for key in episode.files}
+            assert set(lengths.values()) == {int(path.stem.rsplit("-", 1)[1])}, path
+    checkpoint_steps = []
+    for path in sorted((logdir / "checkpoints").glob("ckpt_*.pt")):
+        state = torch.load(path, weights_only=True)
+        assert int(path.stem.split("_")[1]) == state["step"]
+        checkpoint_steps.append(state["step"])
+    return steps, checkpoint_steps
+
+
+def parse_line(line):
+    try:
+        return json.loads(line)
+    except json.JSONDecodeError:
+        return None  # the line a kill cut short (check_logdir allows it only last)
+
+
+def partial_files(logdir):
+    return sorted(p for p in pathlib.Path(logdir).rglob("*.tmp"))
+
+
+# --------------------------------------------------------------------------- SIGKILL and resume
+
+def test_sigkill_at_a_random_point_after_a_checkpoint_then_resume(tmp_path):
+    seed = random.randrange(2**31)
+    delay = random.Random(seed).uniform(0.0, 5.0)
+    logdir = tmp_path / "run"
+    command = [sys.executable, "-m", "director.cli", "train", "--configs", "pinpad", "debug",
+               "--agent", "dreamer", "--task", "pinpad_three", "--env.length", "100", "--device", "cpu",
+               "--threads", "1", "--logdir", str(logdir), "--train.eval_every", "60",
+               "--train.log_every", "60"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(tmp_path / "first.log", "w") as out:
+        process = subprocess.Popen(command + ["--steps", "1000000"], stdout=out, stderr=subprocess.STDOUT,
+                                   cwd=tmp_path, env=env)
+        try:
+            deadline = time.monotonic() + 240
+            while not list((logdir / "checkpoints").glob("ckpt_*.pt")):
+                assert process.poll() is None, (tmp_path / "first.log").read_text()
+                assert time.monotonic() < deadline, "no checkpoint appeared"
+                time.sleep(0.1)
+            time.sleep(delay)
+        finally:
+            process.send_signal(signal.SIGKILL)
+            process.wait()
+    context = f"(killed {delay:.2f} s after the first checkpoint; random seed {seed})"
+
+    _, checkpoint_steps = check_logdir(logdir, allow_cut_last_line=True)
+    last = max(checkpoint_steps)
+    last_path = logdir / "checkpoints" / f"ckpt_{last:012d}.pt"
+    before = {p.name for p in (logdir / "replay").glob("[!.]*.npz")
+              if p.stat().st_mtime <= last_path.stat().st_mtime}
+    kept = [r for r in map(parse_line, (logdir / "metrics.jsonl").read_text().splitlines())
+            if r is not None and r["step"] <= last]
+
+    result = subprocess.run(command + ["--steps", str(last + 150)], capture_output=True, text=True,
+                            cwd=tmp_path, env=env, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"resumed from {last_path.name} at step {last:,}" in result.stdout, context
+    steps, checkpoint_steps = check_logdir(logdir)
+    assert partial_files(logdir) == [], context
+    assert max(checkpoint_steps) == last + 150, context               # training went past the checkpoint
+    assert steps[-1] == last + 150 and any(last < s < last + 150 for s in steps), context
+    records = [json.loads(line) for line in (logdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r for r in records if r["step"] <= last] == kept, context  # the history up to it is untouched
+    assert before <= {p.name for p in (logdir / "replay").glob("[!.]*.npz")}, context
+
+
+def test_ctrl_c_saves_a_checkpoint_at_the_current_step_and_exits_cleanly(tmp_path):
+    logdir = tmp_path / "run"
+    command = [sys.executable, "-m", "director.cli", "train", "--configs", "pinpad", "debug",
+               "--agent", "random", "--task", "pinpad_three", "--env.length", "20", "--device", "cpu",
+               "--threads", "1", "--logdir", str(logdir), "--train.eval_every", "200"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    process = subprocess.Popen(command + ["--steps", "100000000"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
+    try:
+        deadline = time.monotonic() + 240
+        while not list((logdir / "checkpoints").glob("ckpt_*.pt")):
+            assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+            time.sleep(0.1)
+        time.sleep(0.5)
+    finally:
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=120)
+    assert process.returncode == 130 and "Traceback" not in err, out + err
+    line = next(line for line in out.splitlines() if "stopped by SIGINT at step" in line)
+    step = int(line.split("at step ")[1].split(";")[0].replace(",", ""))
+    _, checkpoint_steps = check_logdir(logdir)
+    assert max(checkpoint_steps) == step and f"ckpt_{step:012d}.pt" in line
+
+    result = subprocess.run(command + ["--steps", str(step + 100)], capture_output=True, text=True,
+                            cwd=tmp_path, env=env, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"resumed from ckpt_{step:012d}.pt at step {step:,}" in result.stdout
+    steps, _ = check_logdir(logdir)
+    assert steps[-1] == step + 100
+
+
+# --------------------------------------------------------------------------- complete checkpoints
+
+def test_checkpoint_restores_every_part_of_the_training_state(tmp_path):
+    import torch
+    logdir = tmp_path / "run"
+    config = debug_config(logdir)
+    first = build(config, logdir)
+    first.run()
+    rng = torch.get_rng_state()
+    state = first.state_dict()
+    assert first.updates > 1 and first.driver.state is not None
+
+    second = build(config, logdir)
+    assert second.restore()
+    assert_same(second.state_dict()["agent"], state["agent"], "agent")  # weights, Adam, norms, counters
+    assert torch.equal(torch.get_rng_state(), rng)
+    for name in ("step", "updates", "nonfinite_updates", "logged_step", "every", "episodes", "pending",
+                 "driver", "config"):
+        assert_same(second.state_dict()[name], state[name], name)
+    assert_same(second.replay.sample(4), first.replay.sample(4), "replay sample")
+    assert_same(second.eval_replay.sample(4), first.eval_replay.sample(4), "eval replay sample")
+    obs = {"is_first": np.zeros(3, bool)}
+    assert_same(second.random_agent.policy(obs)[0], first.random_agent.policy(obs)[0], "random actions")
+
+    # The next update is the same on both: optimiser moments, normalisers, AutoAdapt scales and
+    # slow-critic counters all came back.
+    batch = first.replay.sample(config.batch_size)
+    torch.set_rng_state(rng)
+    metrics_first = first.agent.train(batch)
+    torch.set_rng_state(rng)
+    metrics_second = second.agent.train(batch)
+    assert_same(metrics_second, metrics_first, "metrics")
+    assert_same(second.agent.state_dict(), first.agent.state_dict(), "agent after an update")
+    second.driver.close()
+    first.driver.close()
+
+
+def test_keeps_the_newest_checkpoints_and_skips_a_damaged_one(tmp_path):
+    from director import checkpoint as ckpt
+    folder = ckpt.CheckpointDir(tmp_path, keep=2)
+    for step in (10, 20, 30):
+        folder.save(step, {"step": step})
+    assert [p.name for p in folder.paths()] == ["ckpt_000000000020.pt", "ckpt_000000000030.pt"]
+    newest = folder.paths()[-1]
+    newest.write_bytes(newest.read_bytes()[:20])  # damaged on disk
+    with pytest.warns(RuntimeWarning, match="corrupt"):
+        path, state = folder.load_latest()
+    assert path.name == "ckpt_000000000020.pt" and state == {"step": 20}
+
+
+def test_restart_removes_partial_writes_and_a_cut_metrics_line(tmp_path):
+    from director import checkpoint as ckpt
+    from director.logger import JSONLOutput
+    (tmp_path / "replay").mkdir()
+    leftovers = [tmp_path / "replay" / ".x.npz.ab12.tmp", tmp_path / ".config.yaml.cd34.tmp"]
+    for path in leftovers:
+        path.write_bytes(b"half")
+    (tmp_path / "replay" / "keep.npz").write_bytes(b"x")
+    assert sorted(ckpt.remove_partial_writes(tmp_path)) == sorted(leftovers)
+    assert [p.name for p in tmp_path.rglob("*") if p.is_file()] == ["keep.npz"]
+
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2}\n{"step": 3}\n{"step": 4, "a')
+    assert JSONLOutput(tmp_path).truncate_after(2) == 2
+    assert (tmp_path / "metrics.jsonl").read_text() == '{"step": 1}\n{"step": 2}\n'
+
+
+# --------------------------------------------------------------------------- non-finite losses
+
+def test_nonfinite_updates_are_counted_and_divergence_stops_with_a_checkpoint(tmp_path, monkeypatch):
+    from director.run.train import TrainingDiverged
+
+    def poison(trainer, updates):
+        sample = trainer.replay.sample
+        calls = {"n": 0}
+
+        def nan_sample(batch):
+            out = sample(batch)
+            calls["n"] += 1
+            if calls["n"] in updates:
+                out["reward"] = np.full_like(out["reward"], np.nan)
+            return out
+        monkeypatch.setattr(trainer.replay, "sample", nan_sample)
+
+    logdir = tmp_path / "some"
+    trainer = build(debug_config(logdir, **{"train.steps": 100, "train.log_every": 1000}), logdir)
+    poison(trainer, updates={2, 3})  # two of the updates see NaN rewards
+    trainer.run()
+    last = json.loads((logdir / "metrics.jsonl").read_text().splitlines()[-1])
+    assert last["train/nonfinite_updates"] == 2 and last["train/updates"] > 3
+    trainer.driver.close()
+
+    logdir = tmp_path / "all"
+    trainer = build(debug_config(logdir, **{"train.max_nonfinite": 3, "train.steps": 1000}), logdir)
+    poison(trainer, updates=set(range(1, 100)))
+    with pytest.raises(TrainingDiverged, match="the wm loss was non-finite for 3 consecutive updates"):
+        trainer.run()
+    trainer.driver.close()
+    from director import checkpoint as ckpt
+    path, state = ckpt.CheckpointDir(logdir / "checkpoints").load_latest()
+    assert state["nonfinite_updates"] == 3 and state["updates"] == 3
+    assert state["agent"]["optimizers"]["wm"]["skipped"] == 3
+    assert path.name == f"ckpt_{state['step']:012d}.pt"
+
+
+def test_cli_reports_divergence_without_a_traceback(tmp_path):
+    logdir = tmp_path / "run"
+    args = ["train", "--configs", "pinpad", "debug", "--agent", "dreamer", "--task", "test_nan_reward",
+            "--logdir", str(logdir), "--device", "cpu", "--threads", "1", "--env.length", "20",
+            "--train.train_fill", "40", "--train.eval_fill", "0", "--train.train_every", "10",
+            "--train.max_nonfinite", "2"]
+    code = (f"import sys; sys.path.insert(0, {str(TESTS)!r}); import test_crash; "
+            f"test_crash.register_test_envs(); from director import cli; sys.exit(cli.main({args!r}))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                            timeout=300)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
+    last_line = result.stderr.strip().splitlines()[-1]
+    assert last_line.startswith("error: the wm loss was non-finite for 2 consecutive updates"), result.stderr
+    assert "with a checkpoint in" in result.stderr and list((logdir / "checkpoints").glob("ckpt_*.pt"))
+
+
+# --------------------------------------------------------------------------- full or read-only disks
+
+@contextlib.contextmanager
+def unprivileged():
+    """Runs the block with the effective uid of `nobody` when the tests run as root (root ignores modes)."""
+    if os.geteuid() != 0:
+        yield
+        return
+    os.seteuid(65534)
+    try:
+        yield
+    finally:
+        os.seteuid(0)
+
+
+def test_read_only_logdir_fails_before_any_work_with_a_clear_message():
+    from director.run.train import RunFailed, train
+    parent = pathlib.Path(tempfile.mkdtemp())
+    try:
+        parent.chmod(0o755)
+        logdir = parent / "readonly"
+        logdir.mkdir(mode=0o555)
+        logdir.chmod(0o555)
+        config = debug_config(logdir, agent="random")
+        with unprivileged(), pytest.raises(RunFailed) as failure:
+            train(config, logdir)
+        assert str(failure.value.code) == f"error: the logdir {logdir} is not writable: Permission denied"
+        assert list(logdir.iterdir()) == []
+    finally:
+        shutil.rmtree(parent)
+
+
+def full_disk_after(monkeypatch, allowed: int):
+    """The library's file writes fail with ENOSPC from write number `allowed` + 1 on, half-way through."""
+    from director import checkpoint as ckpt
+    real = ckpt._write_all
+    calls = {"n": 0}
+
+    def write(fd, data):
+        calls["n"] += 1
+        if calls["n"] > allowed:
+            real(fd, bytes(data[:len(data) // 2]))
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(fd, data)
+    monkeypatch.setattr(ckpt, "_write_all", write)
+    return calls
+
+
+@pytest.mark.parametrize("allowed, failing", [(0, "eval_replay/"), (2, "metrics.jsonl"), (5, "/replay/"),
+                                              (8, "checkpoints/ckpt_")])
+def test_full_disk_fails_cleanly_and_leaves_no_partial_file(tmp_path, monkeypatch, allowed, failing):
+    from director.run.train import RunFailed, train
+    logdir = tmp_path / "run"
+    config = debug_config(logdir, agent="random", **{"train.steps": 400, "train.eval_every": 60})
+    config.save(logdir / "config.yaml")
+    calls = full_disk_after(monkeypatch, allowed)
+    with pytest.raises(RunFailed) as failure:
+        train(config, logdir)
+    message = str(failure.value.code)
+    assert message.startswith("error: cannot ") and message.endswith(": the disk is full"), message
+    assert f"{logdir}/" in message and failing in message and calls["n"] == allowed + 1
+    monkeypatch.undo()
+    assert partial_files(logdir) == []
+    if (logdir / "metrics.jsonl").exists():
+        check_logdir(logdir)
+
+
+def test_failed_append_leaves_the_file_as_it_was(tmp_path, monkeypatch):
+    from director.checkpoint import StorageError
+    from director.logger import JSONLOutput
+    output = JSONLOutput(tmp_path)
+    output(1, {"a": 1.0})
+    before = output.path.read_bytes()
+    full_disk_after(monkeypatch, 0)
+    with pytest.raises(StorageError, match=f"cannot append to {output.path}: the disk is full"):
+        output(2, {"a": 2.0})
+    assert output.path.read_bytes() == before
+    (tmp_path / "new").mkdir()
+    with pytest.raises(StorageError):
+        JSONLOutput(tmp_path / "new")(1, {"a": 1.0})
+    assert list((tmp_path / "new").iterdir()) == []  # a file the failed append created is gone again
+
+
+# --------------------------------------------------------------------------- env workers
+
+@pytest.mark.parametrize("mode", ["raise", "exit", "hang"])
+def test_env_worker_that_crashes_or_hangs_is_restarted_and_counted(tmp_path, mode):
+    marker = str(tmp_path / "failed_once")
+    makers = [functools.partial(FlakyEnv, marker, fail_at=4, mode=mode), functools.partial(FlakyEnv)]
+    seen = {0: [], 1: []}
+    with Driver(makers, parallel=True, restart=True, timeout=2.0) as driver:
+        driver.on_step(lambda transition, i: seen[i].append(transition))
+        policy = lambda obs, state: (np.eye(2, dtype=np.float32)[np.zeros(len(obs["is_first"]), int)], state)
+        for _ in range(20):
+            driver.step(policy)
+        assert driver.stats() == {"driver/env_restarts": 1.0, "driver/dropped_episodes": 1.0}
+    assert os.path.exists(marker)
+    firsts = [t for t, transition in enumerate(seen[0]) if transition["is_first"]]
+    # env 0: reset, steps 1..3, then the failure at step 4 -> a fresh worker's reset; full episodes after
+    assert firsts[:3] == [0, 4, 15]
+    assert [int(t["image"][0, 0, 0]) for t in seen[0][4:15]] == list(range(11))
+    assert [t for t, transition in enumerate(seen[1]) if transition["is_first"]] == [0, 11]  # unaffected
+
+
+def test_driver_state_round_trip_reseeds_the_envs_deterministically():
+    from director.envs import make_env
+    make = functools.partial(make_env, "pinpad_three")
+    policy = lambda obs, state: (np.eye(5, dtype=np.float32)[np.ones(len(obs["is_first"]), int)],
+                                 {"steps": len(obs["is_first"])})
+
+    def first_images(driver):
+        seen = []
+        driver.on_step(lambda transition, i: seen.append(transition["image"]))
+        driver.step(policy)
+        return seen
+
+    with Driver([make] * 2, parallel=False, seed=3) as driver:
+        for _ in range(5):
+            driver.step(policy)
+        state = driver.state_dict()
+    assert state["steps"] == 5 and state["policy_state"] == {"steps": 2}
+    with Driver([make] * 2, parallel=False, seed=3) as a, Driver([make] * 2, parallel=False, seed=3) as b, \
+            Driver([make] * 2, parallel=False, seed=3) as fresh:
+        a.load_state_dict(state)
+        b.load_state_dict(state)
+        assert a.steps == 5 and a.state == {"steps": 2}
+        resumed = first_images(a)
+        assert all(np.array_equal(x, y) for x, y in zip(resumed, first_images(b)))
+        # not the episodes the run started with
+        assert not all(np.array_equal(x, y) for x, y in zip(resumed, first_images(fresh)))
+    with Driver([make] * 3, parallel=False, seed=3) as more:
+        more.load_state_dict(state)
+        assert more.state is None  # per-env state of 2 envs does not fit 3

@@ -1,0 +1,114 @@
+"""`director eval`: episodes with mode actions from a saved run, summary.json and videos."""
+
+import importlib.util
+import json
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from director import cli
+from director.checkpoint import CheckpointDir
+from director.run.evaluate import EpisodeCollector, split_quota
+
+
+def train_args(logdir, agent, steps):
+    return ["train", "--configs", "pinpad", "debug", "--agent", agent, "--task", "pinpad_three",
+            "--logdir", str(logdir), "--device", "cpu", "--threads", "1", "--env.length", "20",
+            "--train.train_fill", "40", "--train.eval_fill", "0", "--train.train_every", "10",
+            "--train.eval_every", "20", "--train.log_every", "1000", "--steps", str(steps)]
+
+
+@pytest.fixture(scope="module")
+def random_run(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("random") / "run"
+    assert cli.main(train_args(logdir, "random", 100)) == 0
+    return logdir
+
+
+@pytest.fixture(scope="module")
+def dreamer_run(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("dreamer") / "run"
+    assert cli.main(train_args(logdir, "dreamer", 60)) == 0
+    return logdir
+
+
+def summary(logdir):
+    return json.loads((logdir / "eval" / "summary.json").read_text())
+
+
+def test_split_quota_spreads_episodes_over_envs():
+    assert split_quota(10, 4) == [3, 3, 2, 2]
+    assert split_quota(1, 3) == [1, 0, 0]
+    assert sum(split_quota(7, 2)) == 7
+
+
+def test_collector_takes_each_envs_quota_of_whole_episodes_with_goal_frames():
+    collector = EpisodeCollector([2, 1], video_key="image")
+    # (is_first, is_last, reward) of env 0 and env 1 at each step; env 1 starts mid-episode.
+    steps = [((1, 0, 0), (0, 0, 9)), ((0, 0, 1), (1, 0, 0)), ((0, 1, 2), (0, 0, 3)),
+             ((1, 0, 0), (0, 1, 0)), ((0, 1, 5), (1, 0, 0)), ((1, 0, 0), (0, 1, 4))]
+    for t, envs in enumerate(steps):
+        first, last, reward = zip(*envs)
+        obs = {"is_first": np.array(first, bool), "is_last": np.array(last, bool),
+               "reward": np.array(reward, np.float32), "image": np.full((2, 4, 4, 3), t, np.uint8)}
+        goal = np.full((2, 4, 4, 3), 0.5, np.float32)
+        collector.add(obs, {"action": np.zeros((2, 5)), "log_goal": goal})
+        assert collector.done == (t >= 4)
+    assert [e["return"] for e in collector.episodes] == [3.0, 3.0, 5.0]  # env 0, env 1, env 0 again
+    assert [e["length"] for e in collector.episodes] == [2, 2, 1]
+    frames = np.stack(collector.episodes[1]["frames"])                     # env 1, steps 1..3
+    assert frames.shape == (3, 4, 8, 3)                                    # frame | goal
+    np.testing.assert_array_equal(frames[:, 0, 0, 0], [1, 2, 3])
+    assert (frames[:, :, 4:] == 127).all()                                 # 0.5 * 255 -> uint8
+
+
+def test_random_agent_eval_writes_a_reproducible_summary(random_run, capsys):
+    newest = CheckpointDir(random_run / "checkpoints").latest()
+    assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "3", "--seed", "7"]) == 0
+    out = capsys.readouterr().out
+    first = summary(random_run)
+    returns = first["returns"]
+    assert first["episodes"] == 3 and len(returns) == 3 and first["lengths"] == [20, 20, 20]
+    assert first["mean"] == pytest.approx(np.mean(returns)) and first["std"] == pytest.approx(np.std(returns))
+    assert first["checkpoint"] == str(newest) and first["step"] == 100
+    assert first["agent"] == "random" and first["videos"] == []
+    assert f"return {first['mean']:.4g} ± {first['std']:.4g}" in out and "over 3 episodes" in out
+    assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "3", "--seed", "7"]) == 0
+    assert summary(random_run)["returns"] == returns
+
+
+def test_dreamer_eval_with_an_older_checkpoint_another_task_and_video(dreamer_run):
+    older = CheckpointDir(dreamer_run / "checkpoints").paths()[0]
+    state = torch.load(older, weights_only=True)
+    assert cli.main(["eval", "--logdir", str(dreamer_run), "--checkpoint", str(older), "--episodes", "2",
+                     "--video", "--task", "pinpad_four", "--greedy-manager", "--device", "cpu"]) == 0
+    result = summary(dreamer_run)
+    assert result["step"] == state["step"] < 60 and result["checkpoint"] == str(older)
+    assert result["task"] == "pinpad_four" and result["greedy_manager"] is True
+    assert len(result["videos"]) == 2
+    frames = iio.imread(result["videos"][0])
+    assert frames.shape == (21, 64, 64, 3)  # reset + 20 steps, env frame only (Dreamer has no goal)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("director.hierarchy") is None,
+                    reason="the Director agent (director/hierarchy.py) is not there yet")
+def test_director_eval_video_shows_the_goal_next_to_the_frame(tmp_path):
+    logdir = tmp_path / "run"
+    assert cli.main(train_args(logdir, "director", 44)) == 0  # prefill and the first update
+    assert cli.main(["eval", "--logdir", str(logdir), "--episodes", "1", "--video"]) == 0
+    result = summary(logdir)
+    assert result["agent"] == "director" and len(result["returns"]) == 1
+    assert iio.imread(result["videos"][0]).shape == (21, 64, 128, 3)  # frame | decoded goal
+
+
+def test_eval_without_a_checkpoint_fails_with_a_message(tmp_path, capsys):
+    assert cli.main(["eval", "--logdir", str(tmp_path)]) == 1
+    assert f"error: no checkpoint in {tmp_path / 'checkpoints'}" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_eval_on_an_unavailable_device_fails_with_a_message(random_run, capsys):
+    assert cli.main(["eval", "--logdir", str(random_run), "--device", "cuda"]) == 1
+    assert "CUDA is not available" in capsys.readouterr().err

@@ -1,0 +1,106 @@
+"""`director viz`: seed aggregation, run grouping, goal strips and the written files."""
+
+import json
+import pathlib
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from director import cli
+from director import config as cfg
+from director.logger import write_mp4
+from director.viz import Run, binned_mean_se, goal_strip, group_labels, group_runs
+
+
+def test_binned_mean_and_standard_error_against_hand_computation():
+    a = (np.array([0.0, 10, 20, 30]), np.array([1.0, 2, 3, 4]))
+    b = (np.array([5.0, 25]), np.array([3.0, 5]))
+    centres, mean, se, n = binned_mean_se([a, b], bins=3)  # edges 0, 10, 20, 30
+    np.testing.assert_allclose(centres, [5, 15, 25])
+    # a: bin0 {0} -> 1, bin1 {10} -> 2, bin2 {20, 30} -> 3.5; b: bin0 {5} -> 3, bin1 none, bin2 {25} -> 5
+    np.testing.assert_array_equal(n, [2, 1, 2])
+    np.testing.assert_allclose(mean, [2.0, 2.0, 4.25])
+    np.testing.assert_allclose(se[[0, 2]], [np.std([1, 3], ddof=1) / np.sqrt(2),
+                                            np.std([3.5, 5], ddof=1) / np.sqrt(2)])
+    assert np.isnan(se[1])  # one run: no standard error
+
+
+def test_binned_mean_marks_empty_bins():
+    _, mean, se, n = binned_mean_se([(np.array([0.0, 100]), np.array([1.0, 2]))] * 2, bins=4)
+    np.testing.assert_array_equal(n, [2, 0, 0, 2])
+    assert np.isnan(mean[1:3]).all() and se[0] == 0 and mean[3] == 2
+
+
+def run(name, seed=0, agent="dreamer", config=True):
+    flat = {"agent": agent, "seed": seed, "logdir": f"runs/{name}", "rssm.deter": 64}
+    return Run(pathlib.Path(name), flat if config else None, [])
+
+
+def test_runs_group_by_config_except_seed_and_logdir():
+    runs = [run("a0", 0), run("b", 0, agent="random"), run("a1", 1), run("x", config=False), run("a2", 2)]
+    groups = group_runs(runs)
+    assert [[r.name for r in g] for g in groups] == [["a0", "a1", "a2"], ["b"], ["x"]]
+    assert group_labels(groups[:2]) == ["agent=dreamer (3 seeds)", "agent=random"]
+    assert group_labels([groups[0]]) == ["a0 + a1 (3 seeds)"]
+
+
+def synthetic_goal_video(steps=5, size=16, samples=2, offset=0):
+    """[T, 3·size, samples·size, 3]: start 40 + 20j, goal 120 + 20j, rollout at t 50 + 30t + offset."""
+    frames = np.zeros((steps, 3 * size, samples * size, 3), np.uint8)
+    for j in range(samples):
+        cols = slice(j * size, (j + 1) * size)
+        frames[:, :size, cols] = 40 + 20 * j
+        frames[:, size:2 * size, cols] = 120 + 20 * j
+        for t in range(steps):
+            frames[t, 2 * size:, cols] = 50 + 30 * t + offset
+    return frames
+
+
+def test_goal_strip_lays_out_start_goal_and_rollout_per_sample():
+    strip = goal_strip(synthetic_goal_video(), height=16, width=16, rollout_frames=2)
+    assert strip.shape == (32, 64, 3)  # 2 samples x [start | goal | rollout t=2 | rollout t=4]
+    tiles = strip[::16, ::16, 0]
+    np.testing.assert_array_equal(tiles, [[40, 120, 110, 170], [60, 140, 110, 170]])
+    assert goal_strip(synthetic_goal_video(steps=2), 16, 16, rollout_frames=4).shape == (32, 64, 3)
+    with pytest.raises(ValueError, match="expected 3 rows of 20 pixels"):
+        goal_strip(synthetic_goal_video(), height=20, width=16)
+
+
+def fake_run(root, name, seed, agent, scores, goal_video=False):
+    logdir = root / name
+    logdir.mkdir()
+    cfg.build(["pinpad", "debug"], {"agent": agent, "seed": seed, "logdir": str(logdir)}).save(
+        logdir / "config.yaml")
+    lines = [json.dumps({"step": 100 * (i + 1), "episode/score": s, "fps": 1.0})
+             for i, s in enumerate(scores)]
+    (logdir / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    if goal_video:
+        name = logdir / "videos" / "report_task_impl_manager_image_{:012d}.mp4"
+        write_mp4(str(name).format(100), synthetic_goal_video(offset=-40))
+        write_mp4(str(name).format(200), synthetic_goal_video())
+    return logdir
+
+
+def test_viz_writes_curves_and_the_latest_goal_strip(tmp_path, capsys):
+    runs = [fake_run(tmp_path, "d0", 0, "dreamer", [1, 2, 3], goal_video=True),
+            fake_run(tmp_path, "d1", 1, "dreamer", [3, 4, 5]),
+            fake_run(tmp_path, "r0", 0, "random", [0, 0, 1])]
+    out = tmp_path / "plots" / "score.png"
+    assert cli.main(["viz", "--logdir", *map(str, runs), "--out", str(out), "--rollout-frames", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert iio.imread(out).ndim == 3
+    svg = out.with_suffix(".svg").read_text()
+    assert "agent=dreamer (2 seeds)" in svg and "agent=random" in svg and "episode/score" in svg
+    strip = iio.imread(runs[0] / "viz" / "goals_report_task_impl_manager_image.png")
+    assert strip.shape == (32, 64, 3)
+    # from the newer video (rollout 110 and 170, not 70 and 130); MP4 is lossy, so within a few levels
+    np.testing.assert_allclose(strip[8::16, 8::16, 0], [[40, 120, 110, 170], [60, 140, 110, 170]], atol=6)
+    assert f"{runs[1]} has no goal report videos" in printed
+
+
+def test_viz_names_the_metrics_a_run_has_when_the_metric_is_missing(tmp_path, capsys):
+    logdir = fake_run(tmp_path, "d0", 0, "dreamer", [1, 2])
+    assert cli.main(["viz", "--logdir", str(logdir), "--metric", "episode/scor"]) == 2
+    assert "no values of 'episode/scor'; its metrics include: episode/score, fps" in capsys.readouterr().out
+    assert not (logdir / "viz").exists()
