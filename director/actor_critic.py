@@ -53,6 +53,7 @@ class VFunction(nn.Module):
         o = config.critic_opt
         self.opt = Optimizer("critic", self.net, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
         self.register_buffer("updates", torch.tensor(-1, dtype=torch.int64))  # spec: starts at -1
+        self.last_score: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def _value(self, traj: dict, slow: bool) -> torch.Tensor:
         net = self.target_net if (slow and self.use_slow) else self.net
@@ -68,11 +69,13 @@ class VFunction(nn.Module):
     def train_step(self, traj: dict) -> dict[str, torch.Tensor]:
         """Regress symlog(sg(R_t)) weighted by sg(weight_t); then maybe copy to the target."""
         traj = {k: v.detach() for k, v in traj.items()}
-        ret, _ = self.score(traj)
+        ret, base = self.score(traj)
         dist = self.net(nets.concat_inputs({k: traj[k][:-1] for k in self.inputs}, self.inputs))
         loss = -(dist.log_prob(ret) * traj["weight"][:-1]).mean()
         metrics = self.opt.step(loss)
-        self._update_slow()
+        copied = self._update_slow()
+        # The actor's advantages need the same score unless the slow net was just replaced.
+        self.last_score = None if copied else (ret, base)
         reward = traj[f"reward_{self.name}"]
         metrics.update({
             "imag_reward_mean": reward.mean(), "imag_reward_std": reward.std(),
@@ -82,13 +85,15 @@ class VFunction(nn.Module):
         return metrics
 
     @torch.no_grad()
-    def _update_slow(self) -> None:
-        # Copies at critic updates 1, 101, 201, ... (spec §4.1).
-        if self.updates < 0 or self.updates >= self.slow_every:
+    def _update_slow(self) -> bool:
+        """Copies at critic updates 1, 101, 201, ... (spec §4.1); returns whether it copied."""
+        copy = bool(self.updates < 0 or self.updates >= self.slow_every)
+        if copy:
             for target, source in zip(self.target_net.parameters(), self.net.parameters()):
                 target.lerp_(source, self.slow_fraction)
             self.updates.zero_()
         self.updates += 1
+        return copy
 
 
 class ImagActorCritic(nn.Module):
@@ -140,7 +145,9 @@ class ImagActorCritic(nn.Module):
             metrics.update({f"{name}_{k}": v for k, v in critic.train_step(traj).items()})
         total = 0.0
         for name, critic in self.critics.items():
-            ret, base = critic.score(traj)
+            # REINFORCE needs no gradient through the score: reuse the critic's if still valid.
+            cached = critic.last_score if self.grad == "reinforce" else None
+            ret, base = cached if cached is not None else critic.score(traj)
             ret_n = self.retnorms[name](ret)
             base_n = self.retnorms[name](base, update=False)
             score = self.scorenorms[name](ret_n - base_n)

@@ -44,7 +44,7 @@ class Dreamer(LatentAgent):
         backprop = self.ac.grad == "backprop"
         with self.autocast(), torch.set_grad_enabled(backprop):
             traj = imagine(self.wm, policy, start, is_terminal, self.horizon, self.imag_discount)
-            reward, _ = self.wm.imagine_rewards({k: traj[k][1:] for k in ("deter", "stoch")})
+            reward = self.wm.predict({k: traj[k][1:] for k in ("deter", "stoch")}, "reward")
         traj["reward_extr"] = reward.float()
         traj = {k: v.float() if v.is_floating_point() else v for k, v in traj.items()}
         with self.autocast():

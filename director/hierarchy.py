@@ -187,7 +187,7 @@ class Director(LatentAgent):
         needed = {k for k in REWARDS if self.manager_rews[k] or self.worker_rews[k]} | {"goal"}
         rewards = {}
         if "extr" in needed:
-            reward, _ = self.wm.imagine_rewards({k: traj[k][1:] for k in ("deter", "stoch")})
+            reward = self.wm.predict({k: traj[k][1:] for k in ("deter", "stoch")}, "reward")
             rewards["reward_extr"] = reward.float()
         if "expl" in needed:
             rewards["reward_expl"] = self.goal_ae.expl_reward(traj["deter"][1:])

@@ -314,10 +314,9 @@ class WorldModel(nn.Module):
         metrics.update(self.opt.step(loss.float()))
         return {k: v.detach() for k, v in post.items()}, metrics
 
-    def imagine_rewards(self, states: State) -> tuple[torch.Tensor, torch.Tensor]:
-        """symexp'd reward head and continue probability of imagined states."""
-        feat = self.rssm.features(states)
-        return self.heads["reward"](feat).mean, self.heads["cont"](feat).mean
+    def predict(self, states: State, head: str) -> torch.Tensor:
+        """A head's mean on (imagined) states: the symexp'd reward or the continue probability."""
+        return self.heads[head](self.rssm.features(states)).mean
 
     @torch.no_grad()
     def decode_image(self, states: State, key: str | None = None) -> torch.Tensor:
@@ -369,7 +368,7 @@ def imagine(model: WorldModel, policy, start: State, is_terminal: torch.Tensor, 
         action, extras = policy(state)
         steps.append({**state, "action": action, **extras})
     traj = {k: torch.stack([s[k] for s in steps]) for k in steps[0]}
-    _, cont = model.imagine_rewards({k: traj[k][1:] for k in ("deter", "stoch")})
+    cont = model.predict({k: traj[k][1:] for k in ("deter", "stoch")}, "cont")
     traj["cont"] = torch.cat([(1.0 - is_terminal.float())[None], cont.float()], 0)
     traj["weight"] = cumulative_weight(traj["cont"], discount)
     return traj

@@ -158,7 +158,8 @@ def test_imagine_bookkeeping():
             for key in ("deter", "stoch", "logit"):
                 assert torch.equal(traj[key][t], state[key]), (key, t)
             assert torch.equal(traj["action"][t], agent.ac.policy(state).mode())
-        reward, cont = wm.imagine_rewards({k: traj[k][1:] for k in ("deter", "stoch")})
+        states = {k: traj[k][1:] for k in ("deter", "stoch")}
+        reward, cont = wm.predict(states, "reward"), wm.predict(states, "cont")
     assert torch.equal(traj["deter"][0], start["deter"])
     torch.testing.assert_close(traj["cont"][0], 1 - is_terminal)  # cont_0 from the data
     torch.testing.assert_close(traj["cont"][1:], cont)  # then the continue head's probability
@@ -227,7 +228,8 @@ def test_behaviour_imagines_from_every_posterior_state_with_head_rewards():
     assert torch.equal(traj["stoch"][0], post["stoch"].reshape(8, 8, 8))
     torch.testing.assert_close(traj["cont"][0], 1 - data["is_terminal"].reshape(-1))
     with torch.no_grad():  # the behaviour update did not change the model, so this recomputes the same
-        reward, cont = agent.wm.imagine_rewards({k: traj[k][1:] for k in ("deter", "stoch")})
+        states = {k: traj[k][1:] for k in ("deter", "stoch")}
+        reward, cont = agent.wm.predict(states, "reward"), agent.wm.predict(states, "cont")
     # reward_extr[t] is the reward head at s_{t+1}: the reward for the transition s_t -> s_{t+1}.
     torch.testing.assert_close(traj["reward_extr"], reward)
     torch.testing.assert_close(traj["cont"][1:], cont)

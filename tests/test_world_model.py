@@ -405,7 +405,7 @@ def test_imagined_rewards_are_symexp_of_the_head_and_cont_a_probability(wm):
     with torch.no_grad():
         wm.heads["reward"].head.out.bias.fill_(1.5)  # a non-zero raw output, symexp(1.5) = e^1.5 − 1
     try:
-        reward, cont = wm.imagine_rewards(states)
+        reward, cont = wm.predict(states, "reward"), wm.predict(states, "cont")
         feat = wm.rssm.features(states)
         raw = wm.heads["reward"].head.out(wm.heads["reward"].layers(feat))[..., 0]
         torch.testing.assert_close(reward, torch.sign(raw) * torch.expm1(raw.abs()))
