@@ -2,7 +2,8 @@
 
 Scalars (numbers, 0-d arrays and tensors) go everywhere; videos ([T, H, W, C]
 uint8 or float in [0, 1]) go to TensorBoard as animated GIFs and to
-`logdir/videos/<name>_<step>.mp4`; images ([H, W, C]) go to TensorBoard.
+`logdir/videos/<name>_<step>.mp4`; images ([H, W, C]) go to TensorBoard and to
+`logdir/images/<name>_<step>.png`.
 `metrics.jsonl` holds one JSON object per call: `step` plus the scalar names
 and values (non-finite values as null). Each record is appended whole or not at
 all; `Logger.resume(step)` drops the records after a checkpoint's step and tells
@@ -200,6 +201,8 @@ class Logger:
             elif array.ndim == 3:
                 if self.tensorboard:
                     self.tensorboard.image(step, key, array)
+                if self.videos:  # images also land as PNG files for quick viewing
+                    self.write_png(f"images/{key.replace('/', '_')}_{step:012d}.png", array)
         self.jsonl(step, scalars)
         if self.tensorboard:
             self.tensorboard(step, scalars)

@@ -345,7 +345,11 @@ class WorldModel(nn.Module):
         error = (model - truth + 1) / 2
         video = torch.cat([truth, model, error], 2)  # [N, T, 3H, W, C]
         video = video.permute(1, 2, 0, 3, 4).reshape(video.shape[1], video.shape[2], -1, video.shape[-1])
-        metrics[f"openl_{key}"] = (video.clamp(0, 1) * 255).to(torch.uint8).cpu().numpy()
+        video = (video.clamp(0, 1) * 255).to(torch.uint8).cpu().numpy()
+        metrics[f"openl_{key}"] = video
+        # A still of the same: up to 8 evenly spaced frames from the last context step on, side by side.
+        picks = list(range(context - 1, video.shape[0], max(1, (video.shape[0] - context) // 6)))[:8]
+        metrics[f"openl_{key}_strip"] = np.concatenate([video[i] for i in picks], axis=1)
         return metrics
 
 

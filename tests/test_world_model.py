@@ -493,6 +493,11 @@ def test_report_open_loop_video(wm):
     truth = (data["image"][:6].numpy() * 255).astype(np.uint8)
     np.testing.assert_allclose(video[:, :64, 64:128].astype(int), truth[1].astype(int), atol=1)
     assert "image_loss_mean" in out and torch.equal(wm.kl_adapt.scale, scale)
+    # The still: frames 4, 5, 6, 7 (from the last context step on) side by side.
+    strip = out["openl_image_strip"]
+    assert strip.shape == (3 * 64, 4 * 6 * 64, 3)
+    np.testing.assert_array_equal(strip[:, : 6 * 64], video[4])
+    np.testing.assert_array_equal(strip[:, -6 * 64:], video[7])
 
 
 # --------------------------------------------------------------------------- precision
