@@ -36,7 +36,31 @@ def _independent(base, event_dims: int):
     return Independent(base, event_dims, validate_args=False) if event_dims > 0 else base
 
 
-class OneHotDist:
+class _Independent:
+    """Delegates sampling, log-probabilities and entropies to `self.dist` (the Independent wrapper)
+    and per-dimension entropies to `self.base` (the distribution it wraps)."""
+
+    dist: torch.distributions.Distribution
+    base: torch.distributions.Distribution
+
+    def sample(self) -> torch.Tensor:
+        return self.dist.sample()
+
+    def rsample(self) -> torch.Tensor:
+        return self.dist.rsample()
+
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dist.log_prob(x.float())
+
+    def entropy(self) -> torch.Tensor:
+        return self.dist.entropy()
+
+    def entropy_per_dim(self) -> torch.Tensor:
+        """Entropy of each independent part, not summed: [..., S] for one-hot, [..., A] for Normal."""
+        return self.base.entropy()
+
+
+class OneHotDist(_Independent):
     """Categorical over the last axis of `logits [..., n]`, one-hot valued (spec §1.1 `onehot`).
 
     With `event_dims=2` (logits `[..., S, n]`) the S categoricals are independent and `log_prob` / `entropy`
@@ -74,22 +98,9 @@ class OneHotDist:
         """One-hot argmax [..., n] (no gradient)."""
         return F.one_hot(self.base.logits.argmax(-1), self.classes).float()
 
-    def sample(self) -> torch.Tensor:
-        return self.dist.sample()
-
     def rsample(self) -> torch.Tensor:
         """Straight-through sample (spec §1.1): value one-hot, gradient w.r.t. probs the identity."""
         return self.dist.rsample()
-
-    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        return self.dist.log_prob(x.float())
-
-    def entropy(self) -> torch.Tensor:
-        return self.dist.entropy()
-
-    def entropy_per_dim(self) -> torch.Tensor:
-        """Entropy of each categorical, not summed over the independent axis: [..., S] (or [...])."""
-        return self.base.entropy()
 
     def kl(self, other: OneHotDist) -> torch.Tensor:
         """KL(self ‖ other), summed over the independent categoricals: [...]."""
@@ -170,7 +181,7 @@ class BernoulliDist:
         return self.dist.entropy()
 
 
-class NormalDist:
+class NormalDist(_Independent):
     """Bounded Gaussian policy (spec §1.1 `normal`, §4.5), independent over the last axis `[..., A]`.
 
     mean = tanh(mean_raw), std = (maxstd − minstd)·σ(std_raw) + minstd. Samples are not squashed.
@@ -194,21 +205,6 @@ class NormalDist:
     def mode(self) -> torch.Tensor:
         return self.base.mean
 
-    def sample(self) -> torch.Tensor:
-        return self.dist.sample()
-
-    def rsample(self) -> torch.Tensor:
-        return self.dist.rsample()
-
-    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        return self.dist.log_prob(x.float())
-
-    def entropy(self) -> torch.Tensor:
-        return self.dist.entropy()
-
-    def entropy_per_dim(self) -> torch.Tensor:
-        """Entropy of each action dimension: [..., A]."""
-        return self.base.entropy()
 
 
 def variance_scaling_(weight: torch.Tensor, scale: float) -> torch.Tensor:

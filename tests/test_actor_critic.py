@@ -18,12 +18,6 @@ def make_config(**overrides):
     return cfg.build(["pinpad", "debug"], {"agent": "dreamer", "task": "pinpad_three", **overrides})
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def toy_traj(act_shape=(3,), discrete=True, rewards=("extr",), seed=0):
