@@ -141,15 +141,19 @@ class RSSM(nn.Module):
     def _sample(self, logit: torch.Tensor, sample: bool = True) -> torch.Tensor:
         """Straight-through one-hot sample (or the mode) of logits [..., S, C] (spec §1.1).
 
-        The same as `OneHotDist(logit).rsample()`, without the distribution's
-        logsumexp normalisation, which showed up at ~17% of a world-model step.
+        The same distribution as `OneHotDist(logit).rsample()`, without the distribution's
+        logsumexp normalisation (~17% of a world-model step) and multinomial's per-class noise.
         """
         if not sample:
             return F.one_hot(logit.argmax(-1), self.classes).float()
         probs = torch.softmax(logit, -1)
         if self.unimix:
             probs = (1 - self.unimix) * probs + self.unimix / self.classes
-        index = torch.multinomial(probs.reshape(-1, self.classes), 1).reshape(probs.shape[:-1])
+        # Inverse-CDF sampling: one uniform number per categorical (multinomial draws one per class,
+        # and its random numbers cost more than the rest of the sampling).
+        with torch.no_grad():
+            uniform = torch.rand(*probs.shape[:-1], 1, device=probs.device)
+            index = (probs.cumsum(-1) < uniform).sum(-1).clamp(max=self.classes - 1)
         return F.one_hot(index, self.classes).to(probs.dtype) + (probs - probs.detach())  # exact one-hot value
 
     def _logit(self, layer: nn.Linear, hidden: torch.Tensor) -> torch.Tensor:

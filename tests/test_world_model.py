@@ -495,13 +495,13 @@ def test_report_open_loop_video(wm):
 
 # --------------------------------------------------------------------------- precision
 
-# Measured on this CPU (the fixed Pin Pad batch below, B 4, T 8, untrained debug model, sampling seeds 0-3):
-# |bf16 − float32| was <= 2.4e-4 relative for the image and model loss (2.4e-5 at the seed the test uses;
-# the larger values come from one of the 256 sampled latents flipping), <= 3.5e-3 relative for the KL,
-# and <= 0.003 absolute for the (tiny) reward and continue losses. Wrong casts this catches: feeding the
+# Measured on this CPU (the fixed Pin Pad batch below, B 4, T 8, untrained debug model, sampling seeds 0-7):
+# |bf16 − float32| was <= 1.6e-4 relative for the image and model loss, and <= 1.9e-2 relative for the KL,
+# which moves whenever a sampled latent flips (0-4.7% of the 2048 latents flip between the two precisions);
+# the reward and continue losses, also moved by flips, by <= 11% relative. Wrong casts this catches: feeding the
 # bf16-rounded image as the target moves the image loss by 1.1e-3 relative (2x the bound) at seed 0.
 BF16_TOLERANCE = {"image_loss_mean": (5e-4, 0.0), "model_loss_mean": (5e-4, 0.0),
-                  "kl_loss_mean": (5e-3, 0.0), "reward_loss_mean": (0.0, 0.01), "cont_loss_mean": (0.0, 0.01)}
+                  "kl_loss_mean": (4e-2, 0.0), "reward_loss_mean": (0.15, 0.01), "cont_loss_mean": (0.15, 0.01)}
 
 
 def test_bf16_losses_match_float32():
@@ -523,3 +523,23 @@ def test_bf16_losses_match_float32():
     for key, (rtol, atol) in BF16_TOLERANCE.items():
         assert abs(half[key] - full[key]) <= rtol * abs(full[key]) + atol, (key, full[key], half[key])
     assert half["image_loss_mean"] != full["image_loss_mean"]
+
+
+def test_rssm_sampler_matches_the_categorical_and_passes_straight_through_gradients():
+    from director.world_model import RSSM
+    rssm = RSSM(8, 4, 5, 8, 2, 8, unimix=0.1)
+    torch.manual_seed(0)
+    logit = torch.randn(1, 4, 5).expand(100000, 4, 5).clone().requires_grad_()
+    sample = rssm._sample(logit)
+    assert torch.equal(sample.sum(-1), torch.ones(100000, 4))  # exactly one-hot
+    probs = 0.9 * torch.softmax(logit[0], -1) + 0.1 / 5
+    assert (sample.mean(0) - probs).abs().max() < 0.01  # 3 standard errors at 1e5 draws
+    weights = torch.randn(4, 5)
+    (sample * weights).sum().backward()
+    grad_st = logit.grad.clone()
+    logit.grad = None
+    mixed = 0.9 * torch.softmax(logit, -1) + 0.1 / 5
+    (mixed * weights).sum().backward()
+    torch.testing.assert_close(grad_st, logit.grad)  # gradient of the probs
+    mode = rssm._sample(logit[:1], sample=False)
+    assert torch.equal(mode.argmax(-1), logit[0].argmax(-1)[None])
