@@ -51,6 +51,7 @@ defaults:
     pretrain: 1
     log_every: 10000
     eval_every: 30000        # video and checkpoint period
+    report_every: 0          # agent reports (open-loop and goal videos); 0 = with every log
     expl_until: 0
     keep_checkpoints: 3
     max_nonfinite: 10        # consecutive non-finite losses before training stops
@@ -133,6 +134,7 @@ small:
   train.eval_fill: 1000
   train.log_every: 2000
   train.eval_every: 10000
+  train.report_every: 10000
   replay.size: 500000
 
 # Used to compare throughput with other implementations (docs/benchmarks.md).

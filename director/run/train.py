@@ -98,6 +98,7 @@ class Settings:
     pretrain: int = 1
     log_every: int = 10000
     eval_every: int = 30000
+    report_every: int = 0  # 0: with every log (the reference)
     batch_size: int = 16
     max_nonfinite: int = 10
     log_keys_video: tuple[str, ...] = ("image",)
@@ -110,7 +111,8 @@ class Settings:
         t = config.train
         return cls(steps=t.steps, train_every=t.train_every, train_steps=t.train_steps,
                    train_fill=t.train_fill, eval_fill=t.eval_fill, pretrain=t.pretrain,
-                   log_every=t.log_every, eval_every=t.eval_every, batch_size=config.batch_size,
+                   log_every=t.log_every, eval_every=t.eval_every, report_every=t.report_every,
+                   batch_size=config.batch_size,
                    max_nonfinite=t.max_nonfinite, log_keys_video=tuple(t.log_keys_video),
                    log_keys_sum=t.log_keys_sum, log_keys_mean=t.log_keys_mean,
                    log_keys_max=t.log_keys_max)
@@ -242,6 +244,7 @@ class Trainer:
         self.should_log = Every(settings.log_every)
         self.should_save = Every(settings.eval_every)
         self.should_video = Every(settings.eval_every)
+        self.should_report = Every(settings.report_every or settings.log_every)
         self.episodes = EpisodeStats(settings.log_keys_sum, settings.log_keys_mean, settings.log_keys_max)
         self.videos = VideoRecorder(settings.log_keys_video)
         self.pending: dict[str, list] = defaultdict(list)  # metrics since the last log
@@ -257,7 +260,7 @@ class Trainer:
             "step": self.step, "updates": self.updates, "nonfinite_updates": self.nonfinite_updates,
             "logged_step": self.logged_step,
             "every": {name: getattr(self, name).last for name in
-                      ("should_train", "should_log", "should_save", "should_video")},
+                      ("should_train", "should_log", "should_save", "should_video", "should_report")},
             "agent": self.agent.state_dict(),
             "random_agent": self.random_agent.state_dict(),
             "replay": self.replay.state_dict(),
@@ -353,7 +356,7 @@ class Trainer:
             self.driver.step(policy)
             self._after_vector_step()
         if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
-            self._log()
+            self._log(report=True)
         self.save()
         self.logger.flush()
 
@@ -441,7 +444,8 @@ class Trainer:
         if self._mode == "train" and self.should_save(self.step):
             self.save()
 
-    def _log(self) -> None:
+    def _log(self, report: bool = False) -> None:
+        """Logs the metrics since the last call; agent reports when due (or `report`)."""
         metrics: dict[str, Any] = {}
         for key, values in self.pending.items():
             scalars = [to_scalar(v) for v in values]
@@ -449,7 +453,7 @@ class Trainer:
             if scalars:
                 metrics[key] = float(np.nanmean(scalars)) if not all(np.isnan(scalars)) else float("nan")
         self.pending.clear()
-        if self._mode == "train" and self.last_batch is not None:
+        if self._mode == "train" and self.last_batch is not None and (self.should_report(self.step) or report):
             for key, value in self.agent.report(self.last_batch).items():
                 metrics[f"report/{key}"] = value
             if self.eval_replay is not None and self.eval_replay.episodes:
