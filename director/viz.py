@@ -9,6 +9,12 @@ step, written as PNG and SVG (`FILE` with both suffixes; default
 band of ± one standard error, after averaging each run within the bins of a
 common step grid; a group of one run is drawn as its raw values.
 
+Acting strip: the latest episode video with goals (`episode_policy_image_with_goal`,
+frames [T, H, 2W, C] = env frame | decoded goal) becomes `X/viz/acting_goals.png`:
+the frame and the goal at the last step of the first `--segments` goal periods
+(every `env_skill_duration` steps), side by side, so one sees whether the
+worker got where the manager asked.
+
 Goal strips: Director's report videos (`report/task_impl_<proposal>_image`
 and `eval/...`, written as `X/videos/<name>_<step>.mp4`) hold frames
 [T, 3H, S·W, C] whose rows are the decoded start state, the goal and the
@@ -34,6 +40,7 @@ from director.logger import encode_png, read_metrics
 
 GROUP_IGNORES = ("seed", "logdir")  # config keys in which runs of one group may differ
 GOAL_VIDEO = re.compile(r"^(?P<name>(?:report|eval)_.*task_impl.*)_(?P<step>\d+)\.mp4$")
+EPISODE_GOAL_VIDEO = re.compile(r"^episode_policy_image_with_goal_(?P<step>\d+)\.mp4$")
 
 
 @dataclasses.dataclass
@@ -218,6 +225,34 @@ def write_goal_strips(run: Run, out_dir: pathlib.Path, rollout_frames: int = 4) 
     return paths
 
 
+def episode_goal_strip(frames: np.ndarray, every: int, segments: int = 8) -> np.ndarray:
+    """Episode video [T, H, 2W, C] (frame | goal) -> [H, k·(2W + 2), C] at t = every·j + every − 1.
+
+    Each tile is the frame and the goal in use at the last step of goal period j (k periods, as
+    many as the video holds up to `segments`), followed by a 2-pixel white separator.
+    """
+    times = [every * j + every - 1 for j in range(segments) if every * j + every - 1 < len(frames)]
+    if not times:
+        times = [len(frames) - 1]
+    gap = np.full((frames.shape[1], 2, frames.shape[3]), 255, frames.dtype)
+    return np.concatenate([part for t in times for part in (frames[t], gap)], axis=1)
+
+
+def write_acting_strip(run: Run, out_dir: pathlib.Path, segments: int = 8) -> pathlib.Path | None:
+    import imageio.v3 as iio
+    folder = run.logdir / "videos"
+    videos = sorted((int(m.group("step")), p) for p in (folder.glob("*.mp4") if folder.is_dir() else [])
+                    if (m := EPISODE_GOAL_VIDEO.match(p.name)))
+    if not videos:
+        return None
+    frames = iio.imread(videos[-1][1])
+    every = int((run.config or {}).get("env_skill_duration", 8))
+    path = out_dir / "acting_goals.png"
+    ckpt.atomic_write_bytes(path, encode_png(episode_goal_strip(frames, every, segments)))
+    print(f"[viz] {path}: frame | goal at the end of each goal period, from {videos[-1][1].name}")
+    return path
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="director viz", description="Learning curves and goal strips.")
     parser.add_argument("--logdir", nargs="+", required=True, type=pathlib.Path, help="one or more runs")
@@ -226,9 +261,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         help="curve file; written as .png and .svg (default <first logdir>/viz/<metric>.png)")
     parser.add_argument("--bins", type=int, default=50, help="step bins for the mean over seeds (default 50)")
     parser.add_argument("--rollout-frames", type=int, default=4, help="rollout frames per goal strip row")
+    parser.add_argument("--segments", type=int, default=8, help="goal periods in the acting strip")
     args = parser.parse_args(argv)
-    if args.bins < 1 or args.rollout_frames < 1:
-        parser.error("--bins and --rollout-frames must be >= 1")
+    if args.bins < 1 or args.rollout_frames < 1 or args.segments < 1:
+        parser.error("--bins, --rollout-frames and --segments must be >= 1")
     return args
 
 
@@ -251,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[viz] {path}")
         for run in runs:
             write_goal_strips(run, run.logdir / "viz", args.rollout_frames)
+            write_acting_strip(run, run.logdir / "viz", args.segments)
     except ckpt.StorageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

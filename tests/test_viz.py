@@ -104,3 +104,15 @@ def test_viz_names_the_metrics_a_run_has_when_the_metric_is_missing(tmp_path, ca
     assert cli.main(["viz", "--logdir", str(logdir), "--metric", "episode/scor"]) == 2
     assert "no values of 'episode/scor'; its metrics include: episode/score, fps" in capsys.readouterr().out
     assert not (logdir / "viz").exists()
+
+
+def test_episode_goal_strip_takes_the_last_step_of_each_goal_period():
+    from director.viz import episode_goal_strip
+    frames = np.zeros((30, 4, 8, 3), np.uint8)
+    for t in range(30):
+        frames[t] = t
+    strip = episode_goal_strip(frames, every=8, segments=5)
+    # Periods end at t = 7, 15, 23 (31 is past the video): 3 tiles of width 8 + 2.
+    assert strip.shape == (4, 3 * 10, 3)
+    assert [int(strip[0, 10 * i, 0]) for i in range(3)] == [7, 15, 23]
+    assert (strip[:, 8:10] == 255).all()
