@@ -1,0 +1,422 @@
+"""`director bench`: throughput and FLOPs of the agent's train step on synthetic data.
+
+    director bench [--configs a b ...] [--agent director|dreamer] [--key value ...]
+                   [--steps N] [--seconds S] [--warmup W] [--json FILE]
+
+Presets and `--key value` overrides are config values as for `director train`
+(default presets `pinpad small`, so `--threads`, `--precision bf16` and
+`--device` are the config keys). The options below belong to the benchmark:
+
+    --steps N          timed train steps (default 10); timing stops after N steps or S seconds
+    --seconds S        time budget of the timed train steps (default 60) and of the policy calls
+    --warmup W         untimed train steps first (default 2); the first one also counts the FLOPs
+    --policy-steps P   timed policy calls at batch 4 (default 200)
+    --peak-seconds X   how long to time the reference matmul (default 1)
+    --peak-size M      its size M x M (default 1024)
+    --json FILE        also write the figures as JSON
+
+The agent is built from the config and the env's spaces exactly as `director
+train` builds it, then fed a synthetic batch `[batch_size, replay.chunk]` with
+the replay's layout (random uint8 images, one-hot actions, `is_first` at t = 0).
+Only the agent's public methods are called: `train(batch)`, `policy(obs, state)`
+and `optimizers()`. FLOPs are counted with `torch.utils.flop_counter` (matmuls
+and convolutions, forward and backward, 2 FLOPs per multiply-add; elementwise
+ops are not counted), per phase (the FLOPs since the previous optimiser step,
+named by the optimiser that closes the phase) and per network.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import platform
+import resource
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.modules.module import register_module_forward_hook, register_module_forward_pre_hook
+from torch.optim.optimizer import register_optimizer_step_post_hook
+from torch.utils.flop_counter import FlopCounterMode
+
+from director import agent as agents
+from director import config as cfg
+from director.envs import make_env
+from director.run.driver import ActionSpace
+from director.run.train import env_options, setup_torch
+
+DEFAULT_PRESETS = ("pinpad", "small")
+POLICY_BATCH = 4
+# Options of the benchmark itself (everything else on the command line is a config override).
+OPTIONS = {"steps": 10, "seconds": 60.0, "warmup": 2, "policy-steps": 200, "peak-seconds": 1.0,
+           "peak-size": 1024, "json": ""}
+
+
+# ---------------------------------------------------------------------------
+# Synthetic data.
+
+def synthetic_batch(obs_space: gym.spaces.Dict, act_space: ActionSpace, batch: int, length: int,
+                    rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """A replay-shaped batch `{key: [B, T, ...]}` for the given spaces (spec §5 layout).
+
+    Observation keys (except `log_*`) get random values within their Box bounds
+    (uint8 images uniform over 0..255, float vectors standard normal clipped to
+    the bounds, stored as float32 like the replay does); `action` [B, T, A] is
+    one-hot for discrete spaces and uniform in [-1, 1] for boxes; `reward`
+    float32 [B, T] is standard normal; `is_first` [B, T] is True at t = 0 only;
+    `is_last` and `is_terminal` are all False.
+    """
+    out: dict[str, np.ndarray] = {}
+    lead = (batch, length)
+    for key, space in obs_space.spaces.items():
+        if key.startswith("log_"):
+            continue
+        if not isinstance(space, gym.spaces.Box):
+            raise ValueError(f"observation key '{key}' has space {space}; the benchmark accepts Box spaces")
+        shape = lead + tuple(space.shape)
+        if space.dtype == np.uint8:
+            low = np.broadcast_to(space.low, space.shape).astype(np.int64)
+            high = np.broadcast_to(space.high, space.shape).astype(np.int64)
+            out[key] = rng.integers(low, high + 1, shape, dtype=np.int64).astype(np.uint8)
+        elif np.issubdtype(space.dtype, np.floating):
+            values = rng.standard_normal(shape).astype(np.float32)
+            out[key] = np.clip(values, space.low, space.high).astype(np.float32)
+        else:
+            raise ValueError(f"observation key '{key}' has dtype {space.dtype}; "
+                             "the benchmark accepts uint8 and float Box spaces")
+    if act_space.discrete:
+        choice = rng.integers(0, act_space.shape[0], lead)
+        out["action"] = np.eye(act_space.shape[0], dtype=np.float32)[choice]
+    else:
+        out["action"] = rng.uniform(-1, 1, lead + act_space.shape).astype(np.float32)
+    out["reward"] = rng.standard_normal(lead).astype(np.float32)
+    out["is_first"] = np.zeros(lead, bool)
+    out["is_first"][:, 0] = True
+    out["is_last"] = np.zeros(lead, bool)
+    out["is_terminal"] = np.zeros(lead, bool)
+    return out
+
+
+def policy_observations(batch: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    """The driver's view of n envs at one step: `{key: [n, ...]}` from time step 0 of the batch rows."""
+    if batch["is_first"].shape[0] < n:
+        raise ValueError(f"need a batch of at least {n} rows for {n} envs, got {batch['is_first'].shape[0]}")
+    return {key: value[:n, 0].copy() for key, value in batch.items()}
+
+
+# ---------------------------------------------------------------------------
+# FLOPs.
+
+def count_train_flops(agent, batch: dict[str, np.ndarray], depth: int = 2) -> dict[str, Any]:
+    """Runs one `agent.train(batch)` under the FLOP counter (this is a real update).
+
+    Returns
+      `total`: FLOPs of the whole update, forward and backward;
+      `phases`: the FLOPs since the previous optimiser step, keyed by the
+        optimiser's module path (e.g. `wm` = world-model forward + backward,
+        `ac.critics.extr` = imagination + critic update); `after last update`
+        holds what follows the last step;
+      `forward`: forward FLOPs per network, keyed by the first `depth` parts of
+        its module path (e.g. `wm.decoder`), from module forward hooks. Backward
+        FLOPs are not split by network (the counter's own per-module table
+        credits backward ops to modules whose inputs need no gradient long after
+        their backward has finished), so `backward + outside networks` is the
+        rest of the total.
+    """
+    names = {id(opt.opt): name for name, opt in agent.optimizers().items()}
+    groups = {id(m): ".".join(name.split(".")[:depth]) for name, m in agent.named_modules() if name}
+    counter = FlopCounterMode(display=False)
+    marks: list[tuple[str, int]] = []
+    forward: dict[str, int] = {}
+    active: list[tuple[str, int]] = []  # the outermost agent module in forward, and the count at its start
+
+    def after_step(optimizer, args, kwargs):
+        marks.append((names.get(id(optimizer), type(optimizer).__name__), counter.get_total_flops()))
+
+    def enter(module, args):
+        if id(module) in groups:
+            active.append((groups[id(module)], counter.get_total_flops()))
+
+    def leave(module, args, output):
+        if id(module) in groups and active:
+            group, start = active.pop()
+            if not active:
+                forward[group] = forward.get(group, 0) + counter.get_total_flops() - start
+
+    handles = [register_optimizer_step_post_hook(after_step), register_module_forward_pre_hook(enter),
+               register_module_forward_hook(leave)]
+    try:
+        with counter:
+            agent.train(batch)
+    finally:
+        for handle in handles:
+            handle.remove()
+    total = counter.get_total_flops()
+    phases: dict[str, int] = {}
+    previous = 0
+    for name, mark in marks:
+        key, i = name, 2
+        while key in phases:  # an optimiser stepping twice in one update
+            key, i = f"{name} #{i}", i + 1
+        phases[key] = mark - previous
+        previous = mark
+    if total > previous:
+        phases["after last update"] = total - previous
+    forward = dict(sorted(((k, v) for k, v in forward.items() if v), key=lambda kv: -kv[1]))
+    return {"total": total, "phases": phases, "forward": forward,
+            "backward_and_outside": total - sum(forward.values())}
+
+
+# ---------------------------------------------------------------------------
+# Timing.
+
+def _synchronizer(device: torch.device) -> Callable[[], None]:
+    if device.type == "cuda":
+        return lambda: torch.cuda.synchronize(device)
+    return lambda: None
+
+
+def time_calls(fn: Callable[[], Any], steps: int, seconds: float, sync: Callable[[], None]
+               ) -> tuple[list[float], float]:
+    """Runs `fn` `steps` times or until `seconds` have passed (at least once).
+
+    Returns the wall seconds of each call and the CPU seconds this process used
+    meanwhile (all its threads), which shows how much of the cores it got.
+    """
+    durations: list[float] = []
+    cpu, begin = time.process_time(), time.perf_counter()
+    while len(durations) < max(steps, 1):
+        start = time.perf_counter()
+        fn()
+        sync()
+        durations.append(time.perf_counter() - start)
+        if time.perf_counter() - begin >= seconds:
+            break
+    return durations, time.process_time() - cpu
+
+
+def matmul_peak(device: torch.device, dtype: torch.dtype, size: int, seconds: float) -> float:
+    """GFLOP/s of repeated `size x size` matmuls for about `seconds` (2·size³ FLOPs each)."""
+    sync = _synchronizer(device)
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=generator).to(device, dtype)
+    b = torch.randn(size, size, generator=generator).to(device, dtype)
+    torch.mm(a, b)
+    sync()
+    count, begin = 0, time.perf_counter()
+    while True:
+        torch.mm(a, b)
+        count += 1
+        sync()
+        elapsed = time.perf_counter() - begin
+        if elapsed >= seconds:
+            return 2 * size ** 3 * count / elapsed / 1e9
+
+
+def _summary(timing: tuple[list[float], float]) -> dict[str, float]:
+    """Mean, min, max seconds per call, and `cpu_share`: CPU seconds / (wall seconds x torch threads)."""
+    durations, cpu = timing
+    mean, total = float(np.mean(durations)), float(np.sum(durations))
+    return {"count": len(durations), "seconds": total, "s_per_call": mean, "calls_per_s": 1.0 / mean,
+            "s_min": float(np.min(durations)), "s_max": float(np.max(durations)),
+            "cpu_share": cpu / total / torch.get_num_threads()}
+
+
+def _cpu_name() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _code_version() -> dict[str, Any]:
+    """The git commit of the package and its modified tracked files ({} outside a git checkout)."""
+    root = pathlib.Path(__file__).resolve().parent.parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=10,
+                              check=True).stdout
+    try:
+        commit = git("rev-parse", "--short", "HEAD").strip()
+        status = git("status", "--porcelain", "--untracked-files=no").splitlines()
+        modified = [line.split(maxsplit=1)[1] for line in status if line.strip()]  # "XY path"
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    return {"commit": commit, "modified": modified}
+
+
+# ---------------------------------------------------------------------------
+# The command.
+
+class AgentUnavailable(RuntimeError):
+    """The agent named by the config cannot be built or has nothing to benchmark."""
+
+
+def parse_args(argv: list[str]) -> tuple[list[str], dict[str, Any], dict[str, Any]]:
+    """argv -> (presets, config overrides, benchmark options)."""
+    names, overrides = cfg.parse_overrides(argv)
+    options = dict(OPTIONS)
+    for key, default in OPTIONS.items():
+        if key in overrides:
+            options[key] = cfg.coerce(f"--{key}", overrides.pop(key), default)
+    if options["steps"] < 1 or options["warmup"] < 1 or options["policy-steps"] < 1:
+        raise cfg.ConfigError("--steps, --warmup and --policy-steps need integers >= 1")
+    return names or list(DEFAULT_PRESETS), overrides, options
+
+
+def build_agent(config, obs_space, act_space: ActionSpace):
+    """make_agent, with a clear message when the named agent cannot be built yet."""
+    try:
+        return agents.make_agent(config, obs_space, act_space)
+    except ImportError as error:
+        raise AgentUnavailable(
+            f"the '{config.agent}' agent cannot be built ({type(error).__name__}: {error}); "
+            "benchmark another one with --agent, e.g. --agent dreamer") from error
+
+
+def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Builds the agent and measures it; returns the figures (the JSON layout)."""
+    device = setup_torch(config)
+    sync = _synchronizer(device)
+    env = make_env(config.task, **env_options(config))
+    obs_space, act_space = env.observation_space, ActionSpace(env.action_space)
+    env.close()
+    agent = build_agent(config, obs_space, act_space)
+    if not isinstance(agent, nn.Module):
+        raise AgentUnavailable(f"the '{config.agent}' agent has no networks to benchmark")
+    rng = np.random.default_rng(config.seed)
+    batch = synthetic_batch(obs_space, act_space, config.batch_size, config.replay.chunk, rng)
+    load_before = os.getloadavg()
+
+    flops = count_train_flops(agent, batch)  # also the first warm-up step
+    sync()
+    for _ in range(options["warmup"] - 1):
+        agent.train(batch)
+    sync()
+    train = _summary(time_calls(lambda: agent.train(batch), options["steps"], options["seconds"], sync))
+
+    obs = policy_observations(synthetic_batch(obs_space, act_space, POLICY_BATCH, 1, rng), POLICY_BATCH)
+    carry = {"state": None}
+
+    def act():
+        outputs, carry["state"] = agent.policy(obs, carry["state"], "train")
+        obs["is_first"][:] = False  # the envs continue their episodes
+        return outputs
+
+    for _ in range(2):
+        act()
+    policy = _summary(time_calls(act, options["policy-steps"], options["seconds"], sync))
+    policy["batch"] = POLICY_BATCH
+    policy["env_steps_per_s"] = POLICY_BATCH * policy["calls_per_s"]
+
+    size, seconds = options["peak-size"], options["peak-seconds"]
+    peak = {"size": size, "float32_gflops": matmul_peak(device, torch.float32, size, seconds)}
+    if config.precision == "bf16":
+        peak["bf16_gflops"] = matmul_peak(device, torch.bfloat16, size, seconds)
+    load_after = os.getloadavg()
+
+    every, envs = config.train.train_every, config.env.amount
+    # One update per `train_every` env steps = train_every / envs policy calls (env time not included).
+    learner_bound = every / (train["s_per_call"] + every / envs * policy["s_per_call"])
+    params = {name: sum(p.numel() for p in module.parameters()) for name, module in agent.named_children()}
+    return {
+        "agent": config.agent, "task": config.task, "presets": presets, "code": _code_version(),
+        "overrides": {k: v for k, v in overrides.items()},
+        "sizes": {"batch_size": config.batch_size, "chunk": config.replay.chunk,
+                  "imag_horizon": config.imag_horizon, "deter": config.rssm.deter, "units": config.rssm.units,
+                  "stoch": config.rssm.stoch, "classes": config.rssm.classes,
+                  "cnn_depth": config.encoder.cnn_depth, "train_every": every, "envs": envs},
+        "params": params,
+        "machine": {"device": str(device), "cpu": _cpu_name(), "threads": torch.get_num_threads(),
+                    "precision": config.precision, "torch": torch.__version__,
+                    "python": platform.python_version(), "load_avg_before": list(load_before),
+                    "load_avg_after": list(load_after),
+                    # Linux reports kilobytes: the peak resident memory of this process so far.
+                    "max_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20},
+        "train": {**train, "warmup": options["warmup"], "s_per_step": train["s_per_call"],
+                  "steps_per_s": train["calls_per_s"]},
+        "policy": policy,
+        "flops": {"train_step": flops["total"], "phases": flops["phases"], "forward": flops["forward"],
+                  "backward_and_outside": flops["backward_and_outside"],
+                  "achieved_gflops": flops["total"] / train["s_per_call"] / 1e9},
+        "matmul_peak": peak,
+        "env_steps_per_s_learner_bound": learner_bound,
+    }
+
+
+def _gflop(flops: float) -> str:
+    return f"{flops / 1e9:,.1f} GFLOP"
+
+
+def format_table(r: dict[str, Any]) -> str:
+    """The figures as a readable two-column text table."""
+    s, m, t, p, f = r["sizes"], r["machine"], r["train"], r["policy"], r["flops"]
+    peak = r["matmul_peak"]
+    load = " ".join(f"{x:.2f}" for x in m["load_avg_before"])
+    overrides = f", overrides {r['overrides']}" if r["overrides"] else ""
+    peak_text = f"float32 {peak['float32_gflops']:.1f} GFLOP/s"
+    if "bf16_gflops" in peak:
+        peak_text += f", bf16 {peak['bf16_gflops']:.1f} GFLOP/s"
+    rows = [
+        ("agent", f"{r['agent']} on {r['task']} (presets {' '.join(r['presets'])}{overrides})"),
+        ("sizes", f"batch {s['batch_size']} x chunk {s['chunk']}, horizon {s['imag_horizon']}, "
+                  f"deter {s['deter']}, units {s['units']}, latents {s['stoch']}x{s['classes']}, "
+                  f"cnn depth {s['cnn_depth']}"),
+        ("code", (f"commit {r['code']['commit']}" + (f", modified: {' '.join(r['code']['modified'])}"
+                                                      if r["code"]["modified"] else ""))
+                 if r["code"] else "not a git checkout"),
+        ("params", ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in r["params"].items())),
+        ("machine", f"{m['device']} ({m['cpu']}), {m['threads']} thread(s), torch {m['torch']}, "
+                    f"load avg {load}, peak memory {m['max_rss_gb']:.1f} GiB"),
+        ("precision", m["precision"]),
+        ("train step", f"{t['s_per_step']:.3f} s/step = {t['steps_per_s']:.3f} steps/s (mean of {t['count']} "
+                       f"after {t['warmup']} warm-up; min {t['s_min']:.3f} s, max {t['s_max']:.3f} s; "
+                       f"CPU share {t['cpu_share']:.0%})"),
+        ("policy", f"{p['s_per_call'] * 1e3:.2f} ms/call at batch {p['batch']} = {p['calls_per_s']:.1f} "
+                   f"calls/s = {p['env_steps_per_s']:.0f} env steps/s (mean of {p['count']}; "
+                   f"CPU share {p['cpu_share']:.0%})"),
+        ("FLOPs/step", f"{_gflop(f['train_step'])}, achieved {f['achieved_gflops']:.1f} GFLOP/s "
+                       f"({f['achieved_gflops'] / peak['float32_gflops']:.0%} of the float32 matmul peak)"),
+        ("  by phase", "FLOPs since the previous optimiser step, named by that optimiser"),
+        *[(f"    {name}", _gflop(v)) for name, v in f["phases"].items()],
+        ("  by network", "forward FLOPs"),
+        *[(f"    {name}", _gflop(v)) for name, v in f["forward"].items()],
+        ("    backward + rest", _gflop(f["backward_and_outside"])),
+        ("matmul peak", f"{peak['size']}x{peak['size']} on {m['threads']} thread(s): {peak_text}"),
+        ("learner bound", f"{r['env_steps_per_s_learner_bound']:.1f} env steps/s (an update every "
+                          f"{s['train_every']} env steps, {s['envs']} envs; env time excluded)"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def main(argv: list[str]) -> int:
+    from director.cli import check_values
+    if any(token in ("-h", "--help") for token in argv):
+        print(__doc__.strip())
+        return 0
+    presets, overrides, options = parse_args(list(argv))
+    config = cfg.build(presets, overrides)
+    check_values(config)
+    try:
+        result = run(config, options, presets, overrides)
+    except AgentUnavailable as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(format_table(result))
+    if options["json"]:
+        path = pathlib.Path(options["json"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"[bench] figures written to {path}")
+    return 0

@@ -1,0 +1,169 @@
+"""Tests for director/bench.py: the synthetic batch, the FLOP accounting and the command's JSON."""
+
+import functools
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from director import bench
+from director import config as cfg
+from director.agent import make_agent
+from director.envs import make_env
+from director.optim import Optimizer
+from director.replay import Replay
+from director.run.driver import ActionSpace, Driver
+
+
+@pytest.fixture
+def keep_threads():
+    """`director bench` sets torch's thread count; give the rest of the suite its own back."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_synthetic_batch_has_the_replay_layout_of_real_pinpad_data():
+    chunk, batch_size = 12, 4
+    driver = Driver([functools.partial(make_env, "pinpad_three", length=30)], parallel=False)
+    replay = Replay(None, capacity=1000, chunk=chunk)
+    driver.on_step(replay.add)
+    rng = np.random.default_rng(0)
+    driver(lambda obs, state: (driver.act_space.sample(1, rng), state), episodes=2)
+    real = replay.sample(batch_size)
+
+    fake = bench.synthetic_batch(driver.obs_space, driver.act_space, batch_size, chunk, rng)
+    driver.close()
+    layout = {k: (v.shape, v.dtype) for k, v in real.items()}
+    assert {k: (v.shape, v.dtype) for k, v in fake.items()} == layout
+    replay.add_episode({k: v[0] for k, v in fake.items()})  # raises if the layout differs from the env's
+    assert replay.episodes == 3
+    np.testing.assert_array_equal(fake["is_first"][:, 0], True)
+    assert not fake["is_first"][:, 1:].any() and not fake["is_last"].any() and not fake["is_terminal"].any()
+    np.testing.assert_array_equal(fake["action"].sum(-1), 1.0)  # one-hot rows
+    assert set(np.unique(fake["action"])) == {0.0, 1.0}
+    assert fake["image"].min() < 10 and fake["image"].max() > 245  # spread over the uint8 range
+
+    obs = bench.policy_observations(fake, 4)
+    assert {k: v.shape[1:] for k, v in obs.items()} == {k: v.shape[2:] for k, v in fake.items()}
+    assert all(v.shape[0] == 4 for v in obs.values()) and obs["is_first"].all()
+
+
+def test_synthetic_batch_respects_vector_bounds_and_continuous_actions():
+    space = gym.spaces.Dict({"pos": gym.spaces.Box(-0.5, 0.5, (3,), np.float64),
+                             "log_x": gym.spaces.Box(0, 1, (), np.float32)})
+    act = ActionSpace(gym.spaces.Box(-1, 1, (2,), np.float32))
+    batch = bench.synthetic_batch(space, act, 5, 7, np.random.default_rng(1))
+    assert "log_x" not in batch
+    assert batch["pos"].shape == (5, 7, 3) and batch["pos"].dtype == np.float32  # stored as the replay does
+    assert batch["pos"].min() >= -0.5 and batch["pos"].max() <= 0.5
+    assert batch["action"].shape == (5, 7, 2) and np.abs(batch["action"]).max() <= 1.0
+    assert len(np.unique(batch["action"])) > 10  # continuous, not one-hot
+    with pytest.raises(ValueError, match="accepts Box spaces"):
+        discrete = gym.spaces.Dict({"d": gym.spaces.Discrete(3)})
+        bench.synthetic_batch(discrete, act, 1, 2, np.random.default_rng())
+
+
+class TwoNetAgent(nn.Module):
+    """Two linear nets with their own optimisers and a matmul outside any network; FLOPs known by hand."""
+
+    def __init__(self):
+        super().__init__()
+        self.first = nn.Linear(3, 5, bias=False)
+        self.second = nn.Sequential(nn.Linear(5, 2, bias=False))
+        self.opts = {"first": Optimizer("first", self.first, 1e-3),
+                     "second": Optimizer("second", self.second, 1e-3)}
+
+    def optimizers(self):
+        return self.opts
+
+    def train(self, batch):
+        x = torch.as_tensor(batch["x"])                          # [7, 3], needs no gradient
+        hidden = self.first(x)                                   # fwd 2·7·3·5 = 210
+        self.opts["first"].step(hidden.square().mean())          # weight grad 210 (no input grad)
+        out = self.second(hidden.detach())                       # fwd 2·7·5·2 = 140
+        self.opts["second"].step(out.square().mean())            # weight grad 140
+        return {"extra": x @ torch.ones(3, 4)}                   # 2·7·3·4 = 168, outside networks
+
+
+def test_flop_phases_and_forward_split_match_hand_counts():
+    flops = bench.count_train_flops(TwoNetAgent(), {"x": np.ones((7, 3), np.float32)})
+    assert flops["total"] == 420 + 280 + 168
+    assert flops["phases"] == {"first": 420, "second": 280, "after last update": 168}
+    assert flops["forward"] == {"first": 210, "second": 140}  # the nested Linear is counted once, in `second`
+    assert flops["backward_and_outside"] == 210 + 140 + 168
+
+
+def test_flop_count_of_a_debug_train_step_scales_linearly_with_batch(keep_threads):
+    torch.set_num_threads(1)
+    totals = {}
+    for batch_size in (2, 4):
+        overrides = {"agent": "dreamer", "batch_size": batch_size, "replay.chunk": 6}
+        config = cfg.build(["pinpad", "debug"], overrides)
+        env = make_env(config.task)
+        act = ActionSpace(env.action_space)
+        agent = make_agent(config, env.observation_space, act)
+        batch = bench.synthetic_batch(env.observation_space, act, batch_size, 6, np.random.default_rng(0))
+        flops = bench.count_train_flops(agent, batch)
+        assert flops["total"] > 0
+        assert sum(flops["phases"].values()) == flops["total"]
+        assert set(flops["phases"]) == {"wm", "ac.critics.extr", "ac"}
+        networks = {"wm.encoder", "wm.rssm", "wm.decoder", "wm.heads", "ac.actor", "ac.critics"}
+        assert networks <= set(flops["forward"])
+        totals[batch_size] = flops["total"]
+    assert totals[4] / totals[2] == pytest.approx(2.0, rel=0.02)
+
+
+def test_main_writes_the_figures_as_json(tmp_path, capsys, keep_threads):
+    path = tmp_path / "bench.json"
+    code = bench.main(["--configs", "pinpad", "debug", "--agent", "dreamer", "--steps", "1",
+                       "--json", str(path), "--threads", "1",  # the brief's command, plus what keeps it short
+                       "--warmup", "1", "--policy-steps", "3", "--peak-seconds", "0.1"])
+    assert code == 0
+    result = json.loads(path.read_text())
+    assert {"agent", "task", "presets", "code", "sizes", "params", "machine", "train", "policy", "flops",
+            "matmul_peak", "env_steps_per_s_learner_bound"} <= set(result)
+    assert result["agent"] == "dreamer" and result["presets"] == ["pinpad", "debug"]
+    assert result["sizes"]["batch_size"] == 8 and result["sizes"]["chunk"] == 12
+    machine = result["machine"]
+    assert machine["threads"] == 1 and machine["precision"] == "32" and machine["torch"] == torch.__version__
+    assert machine["max_rss_gb"] > 0.1  # at least the agent and the batch
+    train, policy, flops = result["train"], result["policy"], result["flops"]
+    assert train["count"] == 1 and train["steps_per_s"] == pytest.approx(1 / train["s_per_step"])
+    assert policy["batch"] == 4 and policy["count"] >= 1
+    assert policy["env_steps_per_s"] == pytest.approx(4 * policy["calls_per_s"])
+    assert flops["train_step"] > 0
+    assert flops["achieved_gflops"] == pytest.approx(flops["train_step"] / train["s_per_step"] / 1e9)
+    assert sum(flops["phases"].values()) == flops["train_step"]
+    assert sum(flops["forward"].values()) + flops["backward_and_outside"] == flops["train_step"]
+    assert result["matmul_peak"]["float32_gflops"] > 0 and "bf16_gflops" not in result["matmul_peak"]
+    every, envs = result["sizes"]["train_every"], result["sizes"]["envs"]
+    bound = every / (train["s_per_step"] + every / envs * policy["s_per_call"])
+    assert result["env_steps_per_s_learner_bound"] == pytest.approx(bound)
+    assert result["params"]["wm"] > result["params"]["ac"] > 0
+    out = capsys.readouterr().out
+    assert "train step" in out and "FLOPs/step" in out and str(path) in out
+
+
+def test_an_agent_that_cannot_be_built_fails_clearly(monkeypatch, capsys, keep_threads):
+    def missing(*args, **kwargs):
+        raise ImportError("No module named 'director.hierarchy'")
+
+    monkeypatch.setattr("director.agent.make_agent", missing)
+    assert bench.main(["--configs", "pinpad", "debug", "--threads", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "'director' agent cannot be built" in err and "director.hierarchy" in err
+    assert "--agent dreamer" in err
+
+
+def test_options_are_split_from_config_overrides():
+    presets, overrides, options = bench.parse_args(
+        ["--configs", "pinpad", "small", "--steps", "3", "--rssm.deter", "128", "--json", "out/b.json"])
+    assert presets == ["pinpad", "small"] and overrides == {"rssm.deter": 128}
+    assert options["steps"] == 3 and options["json"] == "out/b.json" and options["seconds"] == 60.0
+    assert bench.parse_args(["--precision", "bf16"])[:2] == (["pinpad", "small"], {"precision": "bf16"})
+    with pytest.raises(cfg.ConfigError, match="--steps"):
+        bench.parse_args(["--steps", "0"])
