@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torch.distributions import Bernoulli, Independent, Normal, OneHotCategoricalStraightThrough
 
@@ -96,7 +95,8 @@ class OneHotDist(_Independent):
 
     def mode(self) -> torch.Tensor:
         """One-hot argmax [..., n] (no gradient)."""
-        return F.one_hot(self.base.logits.argmax(-1), self.classes).float()
+        logits = self.base.logits  # scatter instead of F.one_hot, which syncs with the host
+        return torch.zeros_like(logits).scatter_(-1, logits.argmax(-1, keepdim=True), 1.0)
 
     def rsample(self) -> torch.Tensor:
         """Straight-through sample (spec §1.1): value one-hot, gradient w.r.t. probs the identity."""

@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from director import nets
@@ -145,7 +144,7 @@ class RSSM(nn.Module):
         logsumexp normalisation (~17% of a world-model step) and multinomial's per-class noise.
         """
         if not sample:
-            return F.one_hot(logit.argmax(-1), self.classes).float()
+            return _one_hot(logit.argmax(-1), logit)
         probs = torch.softmax(logit, -1)
         if self.unimix:
             probs = (1 - self.unimix) * probs + self.unimix / self.classes
@@ -154,7 +153,7 @@ class RSSM(nn.Module):
         with torch.no_grad():
             uniform = torch.rand(*probs.shape[:-1], 1, device=probs.device)
             index = (probs.cumsum(-1) < uniform).sum(-1).clamp(max=self.classes - 1)
-        return F.one_hot(index, self.classes).to(probs.dtype) + (probs - probs.detach())  # exact one-hot value
+        return _one_hot(index, probs) + (probs - probs.detach())  # exact one-hot value
 
     def _logit(self, layer: nn.Linear, hidden: torch.Tensor) -> torch.Tensor:
         return layer(hidden).float().reshape(*hidden.shape[:-1], self.stoch, self.classes)
@@ -221,6 +220,12 @@ class RSSM(nn.Module):
         """concat(deter, flatten(stoch)) [..., D + S·C]."""
         stoch = state["stoch"]
         return torch.cat([state["deter"], stoch.reshape(*stoch.shape[:-2], -1).to(state["deter"].dtype)], -1)
+
+
+def _one_hot(index: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """One-hot of `index` [...] shaped and typed like `like` [..., C]; scatter, so no host sync
+    (F.one_hot checks the largest index on the host)."""
+    return torch.zeros_like(like, dtype=torch.float32).scatter_(-1, index.unsqueeze(-1), 1.0)
 
 
 def _expand(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

@@ -193,3 +193,22 @@ def test_modules_run_under_bf16_autocast():
         image = dec(feat)
         action = mlp(feat)
     assert image.dtype == torch.float32 and action.mean.dtype == torch.float32
+
+
+def test_point_transposed_conv_equals_the_convolution():
+    from director.nets import PointConvTranspose2d
+    torch.manual_seed(0)
+    for bias in (False, True):
+        layer = PointConvTranspose2d(32, 8, 5, stride=2, bias=bias)
+        x = torch.randn(7, 32, 1, 1, requires_grad=True)
+        fast = layer(x)
+        slow = torch.nn.functional.conv_transpose2d(x, layer.weight, layer.bias, stride=2)
+        assert fast.shape == (7, 8, 5, 5)
+        torch.testing.assert_close(fast, slow)
+        grads_fast = torch.autograd.grad(fast.square().sum(), [x, layer.weight])
+        grads_slow = torch.autograd.grad(slow.square().sum(), [x, layer.weight])
+        for a, b in zip(grads_fast, grads_slow):
+            torch.testing.assert_close(a, b)
+        bigger = torch.randn(2, 32, 3, 3)  # other inputs take the convolution path
+        torch.testing.assert_close(layer(bigger),
+                                   torch.nn.functional.conv_transpose2d(bigger, layer.weight, layer.bias, stride=2))
