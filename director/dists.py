@@ -11,7 +11,7 @@ import math
 
 import torch
 from torch import nn
-from torch.distributions import Bernoulli, Independent, Normal, OneHotCategoricalStraightThrough
+from torch.distributions import Bernoulli, Independent, Normal
 
 DIST_NAMES = ("mse", "symlog", "binary", "onehot", "normal")
 
@@ -35,35 +35,25 @@ def _independent(base, event_dims: int):
     return Independent(base, event_dims, validate_args=False) if event_dims > 0 else base
 
 
-class _Independent:
-    """Delegates sampling, log-probabilities and entropies to `self.dist` (the Independent wrapper)
-    and per-dimension entropies to `self.base` (the distribution it wraps)."""
+def sample_onehot(probs: torch.Tensor) -> torch.Tensor:
+    """One-hot samples [..., n] of categoricals with `probs` [..., n], by inverse CDF.
 
-    dist: torch.distributions.Distribution
-    base: torch.distributions.Distribution
-
-    def sample(self) -> torch.Tensor:
-        return self.dist.sample()
-
-    def rsample(self) -> torch.Tensor:
-        return self.dist.rsample()
-
-    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
-        return self.dist.log_prob(x.float())
-
-    def entropy(self) -> torch.Tensor:
-        return self.dist.entropy()
-
-    def entropy_per_dim(self) -> torch.Tensor:
-        """Entropy of each independent part, not summed: [..., S] for one-hot, [..., A] for Normal."""
-        return self.base.entropy()
+    One uniform number per categorical (multinomial draws one per class, and its random numbers
+    cost more than the rest of the sampling); the one-hot is a scatter, so nothing syncs with the host.
+    """
+    with torch.no_grad():
+        uniform = torch.rand(*probs.shape[:-1], 1, device=probs.device)
+        index = (probs.cumsum(-1) < uniform).sum(-1, keepdim=True).clamp(max=probs.shape[-1] - 1)
+        return torch.zeros_like(probs, dtype=torch.float32).scatter_(-1, index, 1.0)
 
 
-class OneHotDist(_Independent):
+class OneHotDist:
     """Categorical over the last axis of `logits [..., n]`, one-hot valued (spec §1.1 `onehot`).
 
     With `event_dims=2` (logits `[..., S, n]`) the S categoricals are independent and `log_prob` / `entropy`
     sum over them. `unimix` mixes the softmax with the uniform: probs = (1 − u)·softmax + u/n.
+    Written out rather than built on torch.distributions, whose argument checks and multinomial sampler
+    cost host syncs and ~3% of a train step.
     """
 
     def __init__(self, logits: torch.Tensor, unimix: float = 0.0, event_dims: int = 1):
@@ -73,34 +63,37 @@ class OneHotDist(_Independent):
         self.classes = logits.shape[-1]
         self.event_dims = event_dims
         if unimix > 0.0:
-            probs = (1.0 - unimix) * torch.softmax(logits, -1) + unimix / self.classes
-            self.base = OneHotCategoricalStraightThrough(probs=probs, validate_args=False)
+            self.probs = (1.0 - unimix) * torch.softmax(logits, -1) + unimix / self.classes
+            self.logits = torch.log(self.probs)
         else:
-            self.base = OneHotCategoricalStraightThrough(logits=logits, validate_args=False)
-        self.dist = _independent(self.base, event_dims - 1)
-
-    @property
-    def probs(self) -> torch.Tensor:
-        """[..., n] probabilities after unimix."""
-        return self.base.probs
-
-    @property
-    def logits(self) -> torch.Tensor:
-        """[..., n] normalised log-probabilities after unimix."""
-        return self.base.logits
+            # Clamped like torch's Categorical, so that 0·log 0 stays 0 for saturated logits.
+            self.logits = torch.log_softmax(logits, -1).clamp(min=torch.finfo(torch.float32).min)
+            self.probs = self.logits.exp()
 
     @property
     def mean(self) -> torch.Tensor:
-        return self.base.probs
+        return self.probs
 
     def mode(self) -> torch.Tensor:
         """One-hot argmax [..., n] (no gradient)."""
-        logits = self.base.logits  # scatter instead of F.one_hot, which syncs with the host
-        return torch.zeros_like(logits).scatter_(-1, logits.argmax(-1, keepdim=True), 1.0)
+        return torch.zeros_like(self.logits).scatter_(-1, self.logits.argmax(-1, keepdim=True), 1.0)
+
+    def sample(self) -> torch.Tensor:
+        return sample_onehot(self.probs.detach())
 
     def rsample(self) -> torch.Tensor:
         """Straight-through sample (spec §1.1): value one-hot, gradient w.r.t. probs the identity."""
-        return self.dist.rsample()
+        return self.sample() + (self.probs - self.probs.detach())  # exactly one-hot forward
+
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        return _sum_event((x.float() * self.logits).sum(-1), self.event_dims - 1)
+
+    def entropy_per_dim(self) -> torch.Tensor:
+        """Entropy of each categorical, not summed over the independent axis: [..., S] (or [...])."""
+        return -(self.probs * self.logits).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return _sum_event(self.entropy_per_dim(), self.event_dims - 1)
 
     def kl(self, other: OneHotDist) -> torch.Tensor:
         """KL(self ‖ other), summed over the independent categoricals: [...]."""
@@ -181,7 +174,7 @@ class BernoulliDist:
         return self.dist.entropy()
 
 
-class NormalDist(_Independent):
+class NormalDist:
     """Bounded Gaussian policy (spec §1.1 `normal`, §4.5), independent over the last axis `[..., A]`.
 
     mean = tanh(mean_raw), std = (maxstd − minstd)·σ(std_raw) + minstd. Samples are not squashed.
@@ -204,6 +197,22 @@ class NormalDist(_Independent):
 
     def mode(self) -> torch.Tensor:
         return self.base.mean
+
+    def sample(self) -> torch.Tensor:
+        return self.dist.sample()
+
+    def rsample(self) -> torch.Tensor:
+        return self.dist.rsample()
+
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        return self.dist.log_prob(x.float())
+
+    def entropy(self) -> torch.Tensor:
+        return self.dist.entropy()
+
+    def entropy_per_dim(self) -> torch.Tensor:
+        """Entropy of each action dimension: [..., A]."""
+        return self.base.entropy()
 
 
 

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from director import nets
-from director.dists import MSEDist, OneHotDist, kl_onehot
+from director.dists import MSEDist, OneHotDist, kl_onehot, sample_onehot
 from director.optim import AutoAdapt, Optimizer
 
 State = dict[str, torch.Tensor]
@@ -140,20 +140,15 @@ class RSSM(nn.Module):
     def _sample(self, logit: torch.Tensor, sample: bool = True) -> torch.Tensor:
         """Straight-through one-hot sample (or the mode) of logits [..., S, C] (spec §1.1).
 
-        The same distribution as `OneHotDist(logit).rsample()`, without the distribution's
-        logsumexp normalisation (~17% of a world-model step) and multinomial's per-class noise.
+        The same as `OneHotDist(logit, unimix).rsample()` without computing log-probabilities, which the
+        RSSM's samples do not need (the KL works on the logits).
         """
         if not sample:
             return _one_hot(logit.argmax(-1), logit)
         probs = torch.softmax(logit, -1)
         if self.unimix:
             probs = (1 - self.unimix) * probs + self.unimix / self.classes
-        # Inverse-CDF sampling: one uniform number per categorical (multinomial draws one per class,
-        # and its random numbers cost more than the rest of the sampling).
-        with torch.no_grad():
-            uniform = torch.rand(*probs.shape[:-1], 1, device=probs.device)
-            index = (probs.cumsum(-1) < uniform).sum(-1).clamp(max=self.classes - 1)
-        return _one_hot(index, probs) + (probs - probs.detach())  # exact one-hot value
+        return sample_onehot(probs.detach()) + (probs - probs.detach())  # exactly one-hot forward
 
     def _logit(self, layer: nn.Linear, hidden: torch.Tensor) -> torch.Tensor:
         return layer(hidden).float().reshape(*hidden.shape[:-1], self.stoch, self.classes)

@@ -153,15 +153,13 @@ def debug_config(**overrides):
 
 
 def test_kl_to_uniform_prior():
+    from director.dists import OneHotDist
     ae = GoalAutoencoder(debug_config(), deter=16)
-    uniform = ae.encode(torch.zeros(1, 16))
-    uniform.base = type(uniform.base)(logits=torch.zeros(1, 8, 8), validate_args=False)
-    assert ae.kl(uniform).item() == pytest.approx(0.0, abs=1e-6)
+    assert ae.kl(OneHotDist(torch.zeros(1, 8, 8), event_dims=2)).item() == pytest.approx(0.0, abs=1e-6)
     onehot = torch.full((1, 8, 8), -1e4)
     onehot[..., 0] = 1e4
-    dist = ae.encode(torch.zeros(1, 16))
-    dist.base = type(dist.base)(logits=onehot, validate_args=False)
-    assert ae.kl(dist).item() == pytest.approx(8 * math.log(8), rel=1e-5)
+    assert ae.kl(OneHotDist(onehot, event_dims=2)).item() == pytest.approx(8 * math.log(8), rel=1e-5)
+    assert ae.kl(ae.prior((3,))).tolist() == pytest.approx([0.0] * 3, abs=1e-6)
 
 
 def test_code_usage_entropy():
