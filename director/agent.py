@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from director.config import ConfigError
+from director.hardware import resolve_precision
 from director.optim import Optimizer
 from director.run.driver import ActionSpace
 
@@ -65,7 +66,7 @@ class LatentAgent(nn.Module):
         self.config = config
         self.obs_space, self.act_space = obs_space, act_space
         self.device = resolve_device(config.device)
-        self.precision = config.precision
+        self.precision, self.precision_reason = resolve_precision(config.precision, self.device)
 
     def autocast(self):
         if self.precision == "bf16":

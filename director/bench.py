@@ -49,6 +49,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from director import agent as agents
 from director import config as cfg
 from director.envs import make_env
+from director.hardware import native_bf16
 from director.run.driver import ActionSpace
 from director.run.train import env_options, setup_torch
 
@@ -284,10 +285,12 @@ def build_agent(config, obs_space, act_space: ActionSpace):
             "benchmark another one with --agent, e.g. --agent dreamer") from error
 
 
-def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
-    """Builds the agent and measures it; returns the figures (the JSON layout)."""
+def prepare(config) -> tuple[Any, dict[str, np.ndarray], torch.device, np.random.Generator]:
+    """Sets up torch, builds the agent from the env's spaces and a synthetic training batch.
+
+    Returns (agent, batch, device, rng); `rng` continues the generator that drew the batch.
+    """
     device = setup_torch(config)
-    sync = _synchronizer(device)
     env = make_env(config.task, **env_options(config))
     obs_space, act_space = env.observation_space, ActionSpace(env.action_space)
     env.close()
@@ -296,6 +299,14 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
         raise AgentUnavailable(f"the '{config.agent}' agent has no networks to benchmark")
     rng = np.random.default_rng(config.seed)
     batch = synthetic_batch(obs_space, act_space, config.batch_size, config.replay.chunk, rng)
+    return agent, batch, device, rng
+
+
+def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Builds the agent and measures it; returns the figures (the JSON layout)."""
+    agent, batch, device, rng = prepare(config)
+    obs_space, act_space = agent.obs_space, agent.act_space
+    sync = _synchronizer(device)
     load_before = os.getloadavg()
 
     flops = count_train_flops(agent, batch)  # also the first warm-up step
@@ -321,9 +332,10 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
 
     size, seconds = options["peak-size"], options["peak-seconds"]
     peak = {"size": size, "float32_gflops": matmul_peak(device, torch.float32, size, seconds)}
-    if config.precision == "bf16":
+    if agent.precision == "bf16" or native_bf16(device)[0]:
         peak["bf16_gflops"] = matmul_peak(device, torch.bfloat16, size, seconds)
     load_after = os.getloadavg()
+    achieved = flops["total"] / train["s_per_call"] / 1e9
 
     every, envs = config.train.train_every, config.env.amount
     # One update per `train_every` env steps = train_every / envs policy calls (env time not included).
@@ -338,7 +350,8 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
                   "cnn_depth": config.encoder.cnn_depth, "train_every": every, "envs": envs},
         "params": params,
         "machine": {"device": str(device), "cpu": _cpu_name(), "threads": torch.get_num_threads(),
-                    "precision": config.precision, "torch": torch.__version__,
+                    "precision": agent.precision, "precision_config": config.precision,
+                    "precision_reason": agent.precision_reason, "torch": torch.__version__,
                     "python": platform.python_version(), "load_avg_before": list(load_before),
                     "load_avg_after": list(load_after),
                     # Linux reports kilobytes: the peak resident memory of this process so far.
@@ -348,10 +361,16 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
         "policy": policy,
         "flops": {"train_step": flops["total"], "phases": flops["phases"], "forward": flops["forward"],
                   "backward_and_outside": flops["backward_and_outside"],
-                  "achieved_gflops": flops["total"] / train["s_per_call"] / 1e9},
+                  "achieved_gflops": achieved,
+                  "fraction_of_peak": achieved / peak[_peak_key(agent.precision)]},
         "matmul_peak": peak,
         "env_steps_per_s_learner_bound": learner_bound,
     }
+
+
+def _peak_key(precision: str) -> str:
+    """The matmul peak a train step at `precision` is compared with."""
+    return "bf16_gflops" if precision == "bf16" else "float32_gflops"
 
 
 def _gflop(flops: float) -> str:
@@ -378,7 +397,8 @@ def format_table(r: dict[str, Any]) -> str:
         ("params", ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in r["params"].items())),
         ("machine", f"{m['device']} ({m['cpu']}), {m['threads']} thread(s), torch {m['torch']}, "
                     f"load avg {load}, peak memory {m['max_rss_gb']:.1f} GiB"),
-        ("precision", m["precision"]),
+        ("precision", f"{'float32' if m['precision'] == '32' else m['precision']} "
+                      f"(precision {m['precision_config']}: {m['precision_reason']})"),
         ("train step", f"{t['s_per_step']:.3f} s/step = {t['steps_per_s']:.3f} steps/s (mean of {t['count']} "
                        f"after {t['warmup']} warm-up; min {t['s_min']:.3f} s, max {t['s_max']:.3f} s; "
                        f"CPU share {t['cpu_share']:.0%})"),
@@ -386,7 +406,8 @@ def format_table(r: dict[str, Any]) -> str:
                    f"calls/s = {p['env_steps_per_s']:.0f} env steps/s (mean of {p['count']}; "
                    f"CPU share {p['cpu_share']:.0%})"),
         ("FLOPs/step", f"{_gflop(f['train_step'])}, achieved {f['achieved_gflops']:.1f} GFLOP/s "
-                       f"({f['achieved_gflops'] / peak['float32_gflops']:.0%} of the float32 matmul peak)"),
+                       f"({f['fraction_of_peak']:.0%} of the "
+                       f"{_peak_key(m['precision']).split('_')[0]} matmul peak)"),
         ("  by phase", "FLOPs since the previous optimiser step, named by that optimiser"),
         *[(f"    {name}", _gflop(v)) for name, v in f["phases"].items()],
         ("  by network", "forward FLOPs"),

@@ -19,10 +19,10 @@ import sys
 
 from director import config as cfg
 from director.checkpoint import CheckpointError, StorageError
+from director.hardware import PRECISIONS
 
 DEFAULT_PRESETS = ("pinpad", "small")
 ALIASES = {"steps": "train.steps"}
-PRECISIONS = ("32", "bf16")
 
 
 def check_values(config: cfg.Config) -> None:

@@ -13,7 +13,7 @@ defaults:
   logdir: ''                 # '' -> ./logdir/<agent>_<task>
   seed: 0
   device: auto               # auto | cpu | cuda | cuda:N
-  precision: '32'            # '32' | bf16 (autocast, on CPU too)
+  precision: auto            # auto | '32' | bf16 (autocast); auto: bf16 where the device computes it natively
   threads: 0                 # torch threads; 0 = 1 when env workers run in processes, else torch's default
   compile: false             # torch.compile the train step's networks
   batch_size: 16
@@ -158,6 +158,7 @@ bench_medium:
 # Tiny, for tests (spec §7.4; deter stays 1024 as in the reference).
 debug:
   threads: 1
+  precision: '32'             # the same numbers on every machine, with or without native bf16
   env: {length: 100, restart: false, amount: 2, parallel: none}
   train: {eval_every: 300, log_every: 300, train_fill: 100, eval_fill: 100, train_every: 30, train_steps: 1}
   batch_size: 8

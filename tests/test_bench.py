@@ -9,10 +9,11 @@ import pytest
 import torch
 from torch import nn
 
-from director import bench
+from director import bench, hardware
 from director import config as cfg
 from director.agent import make_agent
 from director.envs import make_env
+from director.hardware import resolve_precision
 from director.optim import Optimizer
 from director.replay import Replay
 from director.run.driver import ActionSpace, Driver
@@ -121,7 +122,8 @@ def test_main_writes_the_figures_as_json(tmp_path, capsys, keep_threads):
     path = tmp_path / "bench.json"
     code = bench.main(["--configs", "pinpad", "debug", "--agent", "dreamer", "--steps", "1",
                        "--json", str(path), "--threads", "1",  # the brief's command, plus what keeps it short
-                       "--warmup", "1", "--policy-steps", "3", "--peak-seconds", "0.1"])
+                       "--warmup", "1", "--policy-steps", "3", "--peak-seconds", "0.1",
+                       "--precision", "auto"])  # the debug preset pins float32
     assert code == 0
     result = json.loads(path.read_text())
     assert {"agent", "task", "presets", "code", "sizes", "params", "machine", "train", "policy", "flops",
@@ -129,7 +131,10 @@ def test_main_writes_the_figures_as_json(tmp_path, capsys, keep_threads):
     assert result["agent"] == "dreamer" and result["presets"] == ["pinpad", "debug"]
     assert result["sizes"]["batch_size"] == 8 and result["sizes"]["chunk"] == 12
     machine = result["machine"]
-    assert machine["threads"] == 1 and machine["precision"] == "32" and machine["torch"] == torch.__version__
+    assert machine["threads"] == 1 and machine["torch"] == torch.__version__
+    chosen, reason = resolve_precision("auto", torch.device("cpu"))
+    assert machine["precision_config"] == "auto" and machine["precision"] == chosen
+    assert machine["precision_reason"] == reason
     assert machine["max_rss_gb"] > 0.1  # at least the agent and the batch
     train, policy, flops = result["train"], result["policy"], result["flops"]
     assert train["count"] == 1 and train["steps_per_s"] == pytest.approx(1 / train["s_per_step"])
@@ -137,9 +142,12 @@ def test_main_writes_the_figures_as_json(tmp_path, capsys, keep_threads):
     assert policy["env_steps_per_s"] == pytest.approx(4 * policy["calls_per_s"])
     assert flops["train_step"] > 0
     assert flops["achieved_gflops"] == pytest.approx(flops["train_step"] / train["s_per_step"] / 1e9)
+    peak = result["matmul_peak"]["bf16_gflops" if chosen == "bf16" else "float32_gflops"]
+    assert flops["fraction_of_peak"] == pytest.approx(flops["achieved_gflops"] / peak)
     assert sum(flops["phases"].values()) == flops["train_step"]
     assert sum(flops["forward"].values()) + flops["backward_and_outside"] == flops["train_step"]
-    assert result["matmul_peak"]["float32_gflops"] > 0 and "bf16_gflops" not in result["matmul_peak"]
+    native = hardware.native_bf16(torch.device("cpu"))[0]
+    assert result["matmul_peak"]["float32_gflops"] > 0 and ("bf16_gflops" in result["matmul_peak"]) == native
     every, envs = result["sizes"]["train_every"], result["sizes"]["envs"]
     bound = every / (train["s_per_step"] + every / envs * policy["s_per_call"])
     assert result["env_steps_per_s_learner_bound"] == pytest.approx(bound)

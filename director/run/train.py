@@ -37,6 +37,7 @@ import torch
 from director import checkpoint as ckpt
 from director.agent import RandomAgent, make_agent
 from director.envs import make_env
+from director.hardware import keep_freed_memory
 from director.logger import Logger, to_scalar
 from director.replay import Replay
 from director.run.driver import Driver
@@ -495,8 +496,9 @@ def resolve_device(name: str) -> torch.device:
 
 
 def setup_torch(config) -> torch.device:
-    """Seeds torch, sets its threads, and resolves `config.device`."""
+    """Seeds torch, sets its threads and the allocator (hardware.keep_freed_memory), resolves `config.device`."""
     torch.manual_seed(config.seed)
+    keep_freed_memory()
     threads = config.threads or (1 if config.env.parallel == "process" else 0)
     if threads:
         torch.set_num_threads(threads)

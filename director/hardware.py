@@ -1,0 +1,76 @@
+"""What the hardware offers: the compute precision it runs fastest, and a memory allocator setting.
+
+`precision: auto` trains in bfloat16 autocast only where the device computes bfloat16 natively (a CPU
+with AMX-BF16 or AVX512-BF16, a CUDA device with bf16 support) and in float32 elsewhere: a CPU without
+native bf16 emulates it, and a train step becomes 2-3x slower than in float32 (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import sys
+import warnings
+
+import torch
+
+PRECISIONS = ("auto", "32", "bf16")
+
+
+def native_bf16(device: torch.device) -> tuple[bool, str]:
+    """(whether `device` computes bfloat16 natively, the reason in words)."""
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+        if torch.cuda.is_bf16_supported(including_emulation=False):
+            return True, f"{name} supports bf16"
+        return False, f"{name} has no native bf16"
+    if device.type != "cpu":
+        return False, f"no bf16 detection for device type '{device.type}'"
+    caps = torch.cpu.get_capabilities()
+    native = [name for name in ("amx_bf16", "avx512_bf16") if caps.get(name)]
+    if native:
+        return True, f"the CPU has {' and '.join(n.upper().replace('_', '-') for n in native)}"
+    return False, "the CPU has neither AMX-BF16 nor AVX512-BF16 (bf16 would be emulated)"
+
+
+def resolve_precision(name: str, device: torch.device) -> tuple[str, str]:
+    """`precision` config value -> ('32' or 'bf16', why). An explicit bf16 without native support warns."""
+    if name not in PRECISIONS:
+        raise ValueError(f"unknown precision '{name}'; known: {', '.join(PRECISIONS)}")
+    native, reason = native_bf16(device)
+    if name == "auto":
+        return ("bf16" if native else "32"), reason
+    if name == "bf16" and not native:
+        _warn_emulated(reason)
+    return name, "set in the config"
+
+
+@functools.cache
+def _warn_emulated(reason: str) -> None:
+    warnings.warn(f"precision bf16: {reason}; expect a train step 2-3x slower than with precision 32 "
+                  "(precision auto picks the faster one)", RuntimeWarning, stacklevel=3)
+
+
+# glibc mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Lets glibc's malloc keep freed memory for reuse instead of returning it to the system.
+
+    By default every allocation over 32 MB is a fresh `mmap`, so each large activation of a train step
+    is zero-filled page by page by the kernel again (a third of a step at the bench_medium size was
+    system time). Serving them from the heap and never trimming it removes that cost; the price is that
+    the process keeps its peak memory after a step. Linux with glibc only; returns whether it applied.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False  # not glibc (e.g. musl)
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))

@@ -1,0 +1,47 @@
+import warnings
+
+import pytest
+import torch
+
+from director import hardware
+
+
+def _capabilities(monkeypatch, **flags):
+    caps = {"amx_bf16": False, "avx512_bf16": False, **flags}
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: caps)
+    hardware._warn_emulated.cache_clear()
+
+
+@pytest.mark.parametrize("flags, native", [({"amx_bf16": True}, True), ({"avx512_bf16": True}, True), ({}, False)])
+def test_auto_picks_bf16_only_where_the_cpu_computes_it(monkeypatch, flags, native):
+    _capabilities(monkeypatch, **flags)
+    precision, reason = hardware.resolve_precision("auto", torch.device("cpu"))
+    assert precision == ("bf16" if native else "32")
+    assert ("AMX-BF16" in reason or "AVX512-BF16" in reason)
+    assert ("emulated" in reason) != native
+
+
+def test_explicit_bf16_without_native_support_runs_and_warns_once(monkeypatch):
+    _capabilities(monkeypatch)
+    with pytest.warns(RuntimeWarning, match="2-3x slower"):
+        assert hardware.resolve_precision("bf16", torch.device("cpu")) == ("bf16", "set in the config")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hardware.resolve_precision("bf16", torch.device("cpu"))  # the second time: no warning
+
+
+def test_explicit_values_are_kept_and_unknown_ones_fail(monkeypatch):
+    _capabilities(monkeypatch, amx_bf16=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert hardware.resolve_precision("32", torch.device("cpu"))[0] == "32"
+        assert hardware.resolve_precision("bf16", torch.device("cpu"))[0] == "bf16"
+    with pytest.raises(ValueError, match="known: auto, 32, bf16"):
+        hardware.resolve_precision("fp16", torch.device("cpu"))
+
+
+def test_keep_freed_memory_applies_on_linux_glibc():
+    import platform
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        pytest.skip("glibc's mallopt only")
+    assert hardware.keep_freed_memory()
