@@ -89,7 +89,7 @@ class LatentAgent(nn.Module):
             latent, prev_action, carry = state
         with self.autocast():
             embed = self.wm.encoder(data)
-            latent, _ = self.wm.rssm.obs_step(latent, prev_action, embed, data["is_first"])
+            latent = self.wm.rssm.obs_step(latent, prev_action, embed, data["is_first"])
             outputs, carry = self.act(latent, carry, data["is_first"], mode)
         action = outputs["action"].float()
         numpy = {k: v.float().cpu().numpy() for k, v in outputs.items()}

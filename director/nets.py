@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from director.dists import DistHead
@@ -78,6 +79,19 @@ class Dense(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.act(self.norm(self.linear(x)))
+
+    def partial(self, x: torch.Tensor, start: int, stop: int, bias: bool) -> torch.Tensor:
+        """The Linear's contribution of input features start:stop, x [..., stop − start] (+ the bias).
+
+        A Dense over concat(a, b) is `activate(partial(a, 0, |a|, True) + partial(b, |a|, |a|+|b|, False))`,
+        which lets a caller project one of the parts for many steps at once.
+        """
+        out = F.linear(x, self.linear.weight[:, start:stop])
+        return out + self.linear.bias if bias and self.linear.bias is not None else out
+
+    def activate(self, pre: torch.Tensor) -> torch.Tensor:
+        """Norm and activation of a summed `partial` projection."""
+        return self.act(self.norm(pre))
 
 
 class MLP(nn.Module):

@@ -169,35 +169,66 @@ class RSSM(nn.Module):
         logit = self._logit(self.img_stats, self.img_out(deter))
         return {"deter": deter, "stoch": self._sample(logit, sample), "logit": logit}
 
+    def prior_logit(self, deter: torch.Tensor) -> torch.Tensor:
+        """The prior's logits [..., S, C] at deter [..., D] (for the KL; any number of leading dims)."""
+        return self._logit(self.img_stats, self.img_out(deter))
+
+    def _project_inputs(self, action: torch.Tensor, embed: torch.Tensor, is_first: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The parts of a posterior step that do not depend on the previous state, for any leading dims.
+
+        img_in's Linear over concat(stoch, action) is split into a stoch part (per step) and an action
+        part; obs_out's over concat(deter, embed) into a deter part and an embed part. The action and
+        embed parts (with the biases) are computed here, for a whole sequence in one matmul each. The
+        action is zero at `is_first`.
+        """
+        stoch_dim = self.stoch * self.classes
+        action = action * _expand(1.0 - is_first.float(), action)
+        action_in = self.img_in.partial(action, stoch_dim, stoch_dim + action.shape[-1], bias=True)
+        embed_in = self.obs_out.partial(embed, self.deter, self.deter + embed.shape[-1], bias=True)
+        return action_in, embed_in
+
+    def _post_step(self, prev: State, init: State, is_first: torch.Tensor, action_in: torch.Tensor,
+                   embed_in: torch.Tensor, sample: bool) -> State:
+        """One posterior step from projected inputs; at `is_first` the previous state is `init`."""
+        keep = 1.0 - is_first.float()
+        deter = prev["deter"] * _expand(keep, prev["deter"]) + init["deter"] * _expand(1.0 - keep, init["deter"])
+        stoch = prev["stoch"] * _expand(keep, prev["stoch"]) + init["stoch"] * _expand(1.0 - keep, init["stoch"])
+        stoch = stoch.reshape(*stoch.shape[:-2], -1)
+        x = self.img_in.activate(self.img_in.partial(stoch.to(action_in.dtype), 0, stoch.shape[-1], False)
+                                 + action_in)
+        deter = self.gru(x, deter)
+        hidden = self.obs_out.activate(self.obs_out.partial(deter, 0, self.deter, False) + embed_in)
+        logit = self._logit(self.obs_stats, hidden)
+        return {"deter": deter, "stoch": self._sample(logit, sample), "logit": logit}
+
     def obs_step(self, prev: State, action: torch.Tensor, embed: torch.Tensor,
-                 is_first: torch.Tensor, sample: bool = True, init: State | None = None
-                 ) -> tuple[State, State]:
-        """Posterior step; at `is_first` the previous state is the initial state and the action zero.
+                 is_first: torch.Tensor, sample: bool = True, init: State | None = None) -> State:
+        """Posterior step (s_{t-1}, a_{t-1}, e_t) -> s_t; at `is_first` the previous state is the initial
+        state and the action zero. The posterior's deter is the prior's: the GRU step from (s_{t-1}, a_{t-1}).
 
         `init` is the initial state for this batch, if the caller already has it.
         """
-        keep = (1.0 - is_first.float())
         init = self.initial_state(is_first.shape) if init is None else init
-        prev = {k: prev[k] * _expand(keep, prev[k]) + init[k] * _expand(1.0 - keep, init[k]) for k in prev}
-        action = action * _expand(keep, action)
-        prior = self.img_step(prev, action, sample)
-        hidden = self.obs_out(torch.cat([prior["deter"], embed.to(prior["deter"].dtype)], -1))
-        logit = self._logit(self.obs_stats, hidden)
-        post = {"deter": prior["deter"], "stoch": self._sample(logit, sample), "logit": logit}
-        return post, prior
+        action_in, embed_in = self._project_inputs(action, embed, is_first)
+        return self._post_step(prev, init, is_first, action_in, embed_in, sample)
 
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor,
                 state: State | None = None) -> tuple[State, State]:
-        """Scan obs_step over T: embed [B, T, E], action [B, T, A], is_first [B, T] -> post, prior [B, T]."""
+        """Scan obs_step over T: embed [B, T, E], action [B, T, A], is_first [B, T] -> post, prior [B, T].
+
+        The prior holds `deter` (the posterior's) and `logit`, computed after the scan for all steps at
+        once; it is not sampled (nothing uses a prior sample of observed steps).
+        """
         init = self.initial_state(embed.shape[0])  # the same for every step of the scan
-        if state is None:
-            state = init
-        posts, priors = [], []
+        state = init if state is None else state
+        action_in, embed_in = self._project_inputs(action, embed, is_first)
+        posts = []
         for t in range(embed.shape[1]):
-            state, prior = self.obs_step(state, action[:, t], embed[:, t], is_first[:, t], init=init)
+            state = self._post_step(state, init, is_first[:, t], action_in[:, t], embed_in[:, t], sample=True)
             posts.append(state)
-            priors.append(prior)
-        return _stack(posts, 1), _stack(priors, 1)
+        post = _stack(posts, 1)
+        return post, {"deter": post["deter"], "logit": self.prior_logit(post["deter"])}
 
     def imagine(self, action: torch.Tensor, state: State) -> State:
         """Scan img_step over an open-loop action sequence [B, T, A] -> prior states [B, T]."""

@@ -117,7 +117,7 @@ def test_eval_mode_takes_the_policy_mode():
     torch.manual_seed(3)
     data = agent.preprocess(first_obs(random_batch(agent), 1))
     with torch.no_grad():
-        post, _ = agent.wm.rssm.obs_step(latent, state[1], agent.wm.encoder(data), data["is_first"])
+        post = agent.wm.rssm.obs_step(latent, state[1], agent.wm.encoder(data), data["is_first"])
         expected = agent.ac.policy(post).mode()
     np.testing.assert_array_equal(out["action"], expected.numpy())
 

@@ -120,13 +120,12 @@ def test_module_shapes_image_only(wm):
     # debug: depth 16, kernels 4,4,4,4: 64 -> 31 -> 14 -> 6 -> 2, channels 128 -> 2·2·128.
     assert embed.shape == (b, t, 512)
     post, prior = wm.rssm.observe(embed, data["action"], data["is_first"])
+    assert post["deter"].shape == (b, t, 1024) and post["deter"].abs().max() < 1
+    assert post["stoch"].shape == (b, t, 8, 8)
+    assert torch.equal(post["stoch"].sum(-1), torch.ones(b, t, 8))  # one-hot
+    assert set(prior) == {"deter", "logit"} and torch.equal(post["deter"], prior["deter"])
     for state in (post, prior):
-        assert state["deter"].shape == (b, t, 1024)
-        assert state["stoch"].shape == (b, t, 8, 8) and state["logit"].shape == (b, t, 8, 8)
-        assert torch.equal(state["stoch"].sum(-1), torch.ones(b, t, 8))  # one-hot
-        assert state["logit"].dtype == torch.float32
-        assert state["deter"].abs().max() < 1
-    assert torch.equal(post["deter"], prior["deter"])
+        assert state["logit"].shape == (b, t, 8, 8) and state["logit"].dtype == torch.float32
     feat = wm.rssm.features(post)
     assert feat.shape == (b, t, wm.rssm.feat_dim) == (b, t, 1024 + 64)
     torch.testing.assert_close(feat, torch.cat([post["deter"], post["stoch"].reshape(b, t, 64)], -1))
@@ -184,11 +183,12 @@ def test_img_step_by_hand(wm):
     assert torch.equal(out["stoch"], F.one_hot(logit.argmax(-1), 8).float())
     # obs_step: the posterior logits come from obs_out over [prior deter, embed]; post deter = prior deter.
     embed = torch.randn(4, rssm.obs_out.linear.in_features - rssm.deter, generator=gen)
-    post, prior = rssm.obs_step(prev, action, embed, torch.zeros(4), sample=False)
-    torch.testing.assert_close(prior["deter"], deter)
+    post = rssm.obs_step(prev, action, embed, torch.zeros(4), sample=False)
     torch.testing.assert_close(post["deter"], deter)
     post_logit = rssm.obs_stats(rssm.obs_out(torch.cat([deter, embed], -1))).reshape(4, 8, 8)
     torch.testing.assert_close(post["logit"], post_logit)
+    assert torch.equal(post["stoch"], F.one_hot(post_logit.argmax(-1), 8).float())
+    torch.testing.assert_close(rssm.prior_logit(post["deter"]), logit)
 
 
 def test_initial_state_and_get_stoch_is_the_prior_mode(wm):
@@ -218,16 +218,15 @@ def test_obs_step_at_is_first_uses_initial_state_and_zero_action(wm):
         action = F.one_hot(torch.randint(0, ACT, (3,), generator=gen), ACT).float()
         embed = torch.randn(3, 512, generator=gen)
         torch.manual_seed(9)
-        reset_post, reset_prior = rssm.obs_step(prev, action, embed, torch.ones(3))
+        reset_post = rssm.obs_step(prev, action, embed, torch.ones(3))
         torch.manual_seed(9)
-        init_post, init_prior = rssm.obs_step(rssm.initial_state(3), torch.zeros(3, ACT), embed, torch.zeros(3))
-        for a, b in ((reset_post, init_post), (reset_prior, init_prior)):
-            for key in a:
-                assert torch.equal(a[key], b[key]), key
+        init_post = rssm.obs_step(rssm.initial_state(3), torch.zeros(3, ACT), embed, torch.zeros(3))
+        for key in reset_post:
+            assert torch.equal(reset_post[key], init_post[key]), key
         # Mixed batch: only rows with is_first are reset (deterministic mode to compare row-wise).
-        mixed, _ = rssm.obs_step(prev, action, embed, torch.tensor([1.0, 0.0, 1.0]), sample=False)
-        kept, _ = rssm.obs_step(prev, action, embed, torch.zeros(3), sample=False)
-        reset, _ = rssm.obs_step(prev, action, embed, torch.ones(3), sample=False)
+        mixed = rssm.obs_step(prev, action, embed, torch.tensor([1.0, 0.0, 1.0]), sample=False)
+        kept = rssm.obs_step(prev, action, embed, torch.zeros(3), sample=False)
+        reset = rssm.obs_step(prev, action, embed, torch.ones(3), sample=False)
         for key in mixed:
             assert torch.equal(mixed[key][[0, 2]], reset[key][[0, 2]]), key
             assert torch.equal(mixed[key][1], kept[key][1]), key
@@ -246,8 +245,8 @@ def test_learned_initial_vector_gets_gradient_through_the_reset(wm):
 
     def grad(is_first, start=None):
         act = action if start is None else torch.zeros_like(action)
-        post, prior = rssm.obs_step(start or prev, act, embed, is_first, sample=False)
-        loss = post["deter"].pow(2).sum() + post["logit"].pow(2).sum() + prior["logit"].pow(3).sum()
+        post = rssm.obs_step(start or prev, act, embed, is_first, sample=False)
+        loss = post["deter"].pow(2).sum() + post["logit"].pow(2).sum() + rssm.prior_logit(post["deter"]).pow(3).sum()
         (g,) = torch.autograd.grad(loss, [rssm.initial], allow_unused=True)
         return torch.zeros(rssm.deter) if g is None else g
 
@@ -270,10 +269,13 @@ def test_observe_equals_a_manual_obs_step_loop(wm):
     state = wm.rssm.initial_state(2)
     for t in range(5):
         # action[t] is the action that produced obs t: it is fed together with embed[t].
-        state, step_prior = wm.rssm.obs_step(state, data["action"][:, t], embed[:, t], data["is_first"][:, t])
-        for key in state:
-            assert torch.equal(post[key][:, t], state[key]), (key, t)
-            assert torch.equal(prior[key][:, t], step_prior[key]), (key, t)
+        state = wm.rssm.obs_step(state, data["action"][:, t], embed[:, t], data["is_first"][:, t])
+        # observe projects the actions and embeddings of all steps in one matmul; a matmul over more
+        # rows may sum in another order, so a step agrees to float32 rounding, not bit for bit.
+        for key in ("deter", "logit"):
+            torch.testing.assert_close(post[key][:, t], state[key], rtol=1e-5, atol=1e-5)
+        assert torch.equal(post["stoch"][:, t], state["stoch"]), t
+        torch.testing.assert_close(prior["logit"][:, t], wm.rssm.prior_logit(state["deter"]), rtol=1e-5, atol=1e-5)
 
 
 def test_imagine_scans_img_step(wm):
