@@ -32,13 +32,12 @@ def lambda_return(reward: torch.Tensor, value: torch.Tensor, disc: torch.Tensor,
     return torch.stack(returns[::-1])
 
 
-def cumulative_weight(cont: torch.Tensor, discount: float) -> torch.Tensor:
-    """weight_t = Π_{i<=t} (γ·cont_i) / γ over the time axis 0 (spec §3.3)."""
-    return torch.cumprod(discount * cont, 0) / discount
-
-
 class VFunction(nn.Module):
-    """A state-value critic for one reward, with a slow target network (spec §4.1)."""
+    """A state-value critic for one reward, with a slow target network (spec §4.1).
+
+    The slow-target counter is a Python int (kept in the module's extra state), so deciding
+    whether to copy needs no device sync.
+    """
 
     def __init__(self, name: str, in_dim: int, inputs: list[str], config):
         super().__init__()
@@ -52,46 +51,59 @@ class VFunction(nn.Module):
         self.discount, self.lam = config.discount, config.return_lambda
         o = config.critic_opt
         self.opt = Optimizer("critic", self.net, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
-        self.register_buffer("updates", torch.tensor(-1, dtype=torch.int64))  # spec: starts at -1
-        self.last_score: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.updates = -1  # critic updates since the last copy to the target; -1 before the first
+
+    def get_extra_state(self) -> torch.Tensor:
+        return torch.tensor(self.updates, dtype=torch.int64)
+
+    def set_extra_state(self, state: torch.Tensor) -> None:
+        self.updates = int(state)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Earlier versions kept the counter in a buffer named `updates`.
+        if prefix + "updates" in state_dict:
+            state_dict[prefix + "_extra_state"] = state_dict.pop(prefix + "updates")
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _value(self, traj: dict, slow: bool) -> torch.Tensor:
         net = self.target_net if (slow and self.use_slow) else self.net
         return net(nets.concat_inputs(traj, self.inputs)).mean
 
-    def score(self, traj: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    def return_and_baseline(self, traj: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """(λ-returns R [L, N], baseline v [L, N]), both from the slow target network."""
         value = self._value(traj, slow=True)  # [L+1, N], symexp'd
         reward = traj[f"reward_{self.name}"]
         disc = self.discount * traj["cont"][1:]
         return lambda_return(reward, value, disc, self.lam), value[:-1]
 
-    def train_step(self, traj: dict) -> dict[str, torch.Tensor]:
-        """Regress symlog(sg(R_t)) weighted by sg(weight_t); then maybe copy to the target."""
+    def train_step(self, traj: dict) -> tuple[dict[str, torch.Tensor], tuple | None]:
+        """Regress symlog(sg(R_t)) weighted by sg(weight_t); then maybe copy to the target.
+
+        Returns the metrics and the (return, baseline) it regressed on, or None for the latter
+        when the slow net was just replaced (they are then stale for the actor).
+        """
         traj = {k: v.detach() for k, v in traj.items()}
-        ret, base = self.score(traj)
+        ret, base = self.return_and_baseline(traj)
         dist = self.net(nets.concat_inputs({k: traj[k][:-1] for k in self.inputs}, self.inputs))
         loss = -(dist.log_prob(ret) * traj["weight"][:-1]).mean()
         metrics = self.opt.step(loss)
         copied = self._update_slow()
-        # The actor's advantages need the same score unless the slow net was just replaced.
-        self.last_score = None if copied else (ret, base)
         reward = traj[f"reward_{self.name}"]
         metrics.update({
             "imag_reward_mean": reward.mean(), "imag_reward_std": reward.std(),
             "imag_critic_mean": dist.mean.detach().mean(), "imag_critic_std": dist.mean.detach().std(),
             "imag_return_mean": ret.mean(), "imag_return_std": ret.std(),
         })
-        return metrics
+        return metrics, None if copied else (ret, base)
 
     @torch.no_grad()
     def _update_slow(self) -> bool:
         """Copies at critic updates 1, 101, 201, ... (spec §4.1); returns whether it copied."""
-        copy = bool(self.updates < 0 or self.updates >= self.slow_every)
+        copy = self.updates < 0 or self.updates >= self.slow_every
         if copy:
             for target, source in zip(self.target_net.parameters(), self.net.parameters()):
                 target.lerp_(source, self.slow_fraction)
-            self.updates.zero_()
+            self.updates = 0
         self.updates += 1
         return copy
 
@@ -104,7 +116,7 @@ class ImagActorCritic(nn.Module):
     is 'reinforce' or 'backprop'.
     """
 
-    def __init__(self, config, in_dim: int, inputs: list[str], act_shape: tuple, discrete: bool,
+    def __init__(self, config, *, in_dim: int, inputs: list[str], act_shape: tuple, discrete: bool,
                  scales: dict[str, float], grad: str, actent_target: float | None = None):
         super().__init__()
         if grad not in ("reinforce", "backprop"):
@@ -140,14 +152,15 @@ class ImagActorCritic(nn.Module):
         return self.actor(nets.concat_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
 
     def update(self, traj: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        metrics = {}
+        metrics, targets = {}, {}
         for name, critic in self.critics.items():
-            metrics.update({f"{name}_{k}": v for k, v in critic.train_step(traj).items()})
+            critic_metrics, targets[name] = critic.train_step(traj)
+            metrics.update({f"{name}_{k}": v for k, v in critic_metrics.items()})
         total = 0.0
         for name, critic in self.critics.items():
-            # REINFORCE needs no gradient through the score: reuse the critic's if still valid.
-            cached = critic.last_score if self.grad == "reinforce" else None
-            ret, base = cached if cached is not None else critic.score(traj)
+            # REINFORCE needs no gradient through the return: reuse the critic's while still valid.
+            reuse = self.grad == "reinforce" and targets[name] is not None
+            ret, base = targets[name] if reuse else critic.return_and_baseline(traj)
             ret_n = self.retnorms[name](ret)
             base_n = self.retnorms[name](base, update=False)
             score = self.scorenorms[name](ret_n - base_n)

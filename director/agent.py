@@ -1,30 +1,50 @@
-"""The agent interface shared by the random, Dreamer and Director agents.
+"""The interface every agent implements, the random agent, and what Dreamer and Director share.
 
-    policy(obs, state, mode) -> (outputs, state)
-        obs: dict of numpy arrays [N, ...] (the driver's latest observations of
-        N envs, with `is_first` marking episode starts); outputs['action'] is
-        [N, A] (one-hot rows for discrete spaces, [-1, 1] for boxes); other
-        outputs are `log_*` arrays for visualisation (e.g. `log_goal` images).
-        mode: 'train' (sample), 'eval' (mode actions).
-    train(batch) -> metrics        batch: dict of numpy arrays [B, T, ...]
-    report(batch) -> metrics       scalars, images [H, W, C] and videos [T, H, W, C]
-    state_dict() / load_state_dict(state)
+Batches are numpy dicts `[B, T, ...]` in the replay's layout; observations are numpy dicts `[N, ...]`
+of the driver's latest step of N envs, with `is_first` marking episode starts.
 """
 
 from __future__ import annotations
 
 import contextlib
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import nn
 
-from director.config import ConfigError
+from director.dists import symlog
 from director.optim import Optimizer
-from director.run.driver import ActionSpace
+from director.spaces import ActionSpace
+from director.world_model import preprocess
 
-AGENTS = ("director", "dreamer", "random")
+# Reward transforms applied to every batch and observation (config `transform_rewards`).
+REWARD_TRANSFORMS = {"off": None, "sign": torch.sign, "tanh": torch.tanh, "symlog": symlog}
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What the training loop, `director eval` and `director bench` use of an agent."""
+
+    def policy(self, obs: dict[str, np.ndarray], state: Any = None, mode: str = "train", video: bool = False
+               ) -> tuple[dict[str, np.ndarray], Any]:
+        """Actions for N envs: outputs['action'] [N, A] (one-hot rows for discrete spaces, [-1, 1] for
+        boxes) and the next policy state. mode 'train' samples, 'eval' takes modes. With `video` the
+        outputs also hold `log_<name>` images [N, H, W, C] in [0, 1] to show next to the frames."""
+
+    def update(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
+        """One training step on a replay batch; returns metrics (tensors or numbers)."""
+
+    def report(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
+        """Metrics, images [H, W, C] and videos [T, H, W, C] about a batch; changes nothing."""
+
+    def optimizers(self) -> dict[str, Optimizer]:
+        """Every optimiser by its module path; an agent without any has nothing to learn."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue: weights, optimiser moments, counters, generators."""
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 class RandomAgent:
@@ -34,14 +54,17 @@ class RandomAgent:
         self.act_space = act_space
         self.rng = np.random.default_rng(seed)
 
-    def policy(self, obs: dict[str, np.ndarray], state: Any = None, mode: str = "train"):
+    def policy(self, obs: dict[str, np.ndarray], state: Any = None, mode: str = "train", video: bool = False):
         n = len(obs["is_first"])
         return {"action": self.act_space.sample(n, self.rng)}, state
 
-    def train(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
+    def update(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
         return {}
 
     def report(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
+        return {}
+
+    def optimizers(self) -> dict[str, Optimizer]:
         return {}
 
     def state_dict(self) -> dict[str, Any]:
@@ -51,21 +74,26 @@ class RandomAgent:
         self.rng.bit_generator.state = state["rng"]
 
 
-class LatentAgent(nn.Module):
-    """What the Dreamer and Director agents share: the world model, acting, state, precision.
+class LatentAgent:
+    """What Dreamer and Director share: the world model, acting from its latent state, updates, state.
 
-    Subclasses build `self.wm` (a WorldModel) and implement `initial_carry(n)`,
-    `act(latent, carry, is_first, mode) -> (outputs, carry)` and
-    `train_behavior(post, data) -> metrics`.
+    Subclasses add their networks with `own(name, module)` (a world model as `wm` first), then
+    implement `initial_carry(n)`, `act(latent, carry, is_first, mode, video) -> (outputs, carry)`
+    and `update_behavior(post, data) -> metrics`. `is_first` given to `act` is a CPU bool tensor [N],
+    so per-env clocks can be kept on the host.
     """
 
-    def __init__(self, config, obs_space, act_space: ActionSpace):
-        super().__init__()
-        from director.run.train import resolve_device
+    def __init__(self, config, obs_space, act_space: ActionSpace, device: torch.device):
         self.config = config
         self.obs_space, self.act_space = obs_space, act_space
-        self.device = resolve_device(config.device)
+        self.device = torch.device(device)
         self.precision = config.precision
+        self.reward_transform = REWARD_TRANSFORMS[config.transform_rewards]
+        self.nets = nn.ModuleDict()  # every network; its module paths name the optimisers and checkpoint keys
+
+    def own(self, name: str, module: nn.Module) -> nn.Module:
+        self.nets[name] = module
+        return module
 
     def autocast(self):
         if self.precision == "bf16":
@@ -73,89 +101,55 @@ class LatentAgent(nn.Module):
         return contextlib.nullcontext()
 
     def preprocess(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        from director.world_model import preprocess
-        return preprocess(batch, self.device)
+        data = preprocess(batch, self.device)
+        if self.reward_transform is not None and "reward" in data:
+            data["reward"] = self.reward_transform(data["reward"])
+        return data
+
+    def initial_state(self, n: int) -> dict[str, Any]:
+        return {"latent": self.wm.rssm.initial_state(n),
+                "action": torch.zeros(n, *self.act_space.shape, device=self.device),
+                "carry": self.initial_carry(n)}
 
     @torch.no_grad()
-    def policy(self, obs: dict[str, np.ndarray], state: Any = None, mode: str = "train"):
+    def policy(self, obs: dict[str, np.ndarray], state: Any = None, mode: str = "train", video: bool = False):
         data = self.preprocess(obs)
-        n = data["is_first"].shape[0]
+        is_first = torch.as_tensor(np.asarray(obs["is_first"], bool))
         if state is None:
-            latent = self.wm.rssm.initial_state(n)
-            prev_action = torch.zeros(n, *self.act_space.shape, device=self.device)
-            carry = self.initial_carry(n)
-        else:
-            latent, prev_action, carry = state
+            state = self.initial_state(len(is_first))
+        elif isinstance(state, tuple):  # (latent, action, carry), as checkpoints of earlier versions hold it
+            state = dict(zip(("latent", "action", "carry"), state))
         with self.autocast():
             embed = self.wm.encoder(data)
-            latent, _ = self.wm.rssm.obs_step(latent, prev_action, embed, data["is_first"])
-            outputs, carry = self.act(latent, carry, data["is_first"], mode)
+            latent, _ = self.wm.rssm.obs_step(state["latent"], state["action"], embed, data["is_first"])
+            outputs, carry = self.act(latent, state["carry"], is_first, mode, video)
         action = outputs["action"].float()
         numpy = {k: v.float().cpu().numpy() for k, v in outputs.items()}
-        return numpy, (latent, action, carry)
+        return numpy, {"latent": latent, "action": action, "carry": carry}
 
-    def train(self, batch: dict[str, np.ndarray] | bool = True) -> dict[str, Any]:
-        if isinstance(batch, bool):  # nn.Module.train(mode)
-            return super().train(batch)
+    def update(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
         data = self.preprocess(batch)
         post, metrics = self.wm.train_step(data, self.autocast)
-        metrics.update(self.train_behavior(post, data))
+        metrics.update(self.update_behavior(post, data))
         return metrics
 
     def report(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
         data = self.preprocess(batch)
         return self.wm.report(data, self.autocast)
 
-    def optimizers(self) -> dict[str, Any]:
-        """Every optimiser of the agent, keyed by its module path."""
-        return {name or "agent": module.opt for name, module in self.named_modules()
+    def optimizers(self) -> dict[str, Optimizer]:
+        return {name: module.opt for name, module in self.nets.named_modules()
                 if isinstance(getattr(module, "opt", None), Optimizer)}
 
-    def state_dict(self, *args, **kwargs) -> dict[str, Any]:
-        if args or kwargs:
-            return super().state_dict(*args, **kwargs)
-        return {"modules": super().state_dict(),
+    def state_dict(self) -> dict[str, Any]:
+        return {"modules": self.nets.state_dict(),
                 "optimizers": {k: v.state_dict() for k, v in self.optimizers().items()}}
 
-    def load_state_dict(self, state: dict[str, Any], strict: bool = True):
-        super().load_state_dict(state["modules"], strict=strict)
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.nets.load_state_dict(state["modules"])
         optimizers = self.optimizers()
         if set(optimizers) != set(state["optimizers"]):
             raise KeyError(f"optimizers differ: checkpoint has {sorted(state['optimizers'])}, "
                            f"agent has {sorted(optimizers)}")
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
-
-    def diverged(self, limit: int) -> str | None:
-        """The name of a module whose loss was non-finite `limit` times in a row."""
-        for name, opt in self.optimizers().items():
-            if opt.skipped >= limit:
-                return name
-        return None
-
-
-def make_agent(config, obs_space, act_space: ActionSpace):
-    """Builds the agent named by `config.agent`.
-
-    A config value the networks cannot be built from (an unknown name, a shape that does not fit the
-    observations) raises ConfigError with the builder's message, which the CLI prints without a traceback.
-    """
-    from director.run.train import resolve_device
-    name = config.agent
-    if name == "random":
-        return RandomAgent(act_space, config.seed)
-    if name not in AGENTS:
-        raise ConfigError(f"unknown agent '{name}'; known: {', '.join(AGENTS)}")
-    try:
-        if name == "dreamer":
-            from director.dreamer import Dreamer
-            agent = Dreamer(config, obs_space, act_space)
-        else:
-            from director.hierarchy import Director
-            agent = Director(config, obs_space, act_space)
-    except ConfigError:
-        raise
-    except (ValueError, KeyError) as error:
-        message = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
-        raise ConfigError(f"cannot build the {name} agent from this config: {message}") from error
-    return agent.to(resolve_device(config.device))

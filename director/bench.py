@@ -18,8 +18,8 @@ Presets and `--key value` overrides are config values as for `director train`
 The agent is built from the config and the env's spaces exactly as `director
 train` builds it, then fed a synthetic batch `[batch_size, replay.chunk]` with
 the replay's layout (random uint8 images, one-hot actions, `is_first` at t = 0).
-Only the agent's public methods are called: `train(batch)`, `policy(obs, state)`
-and `optimizers()`. FLOPs are counted with `torch.utils.flop_counter` (matmuls
+Only the agent's interface is used: `update(batch)`, `policy(obs, state)`,
+`optimizers()` and its networks `nets`. FLOPs are counted with `torch.utils.flop_counter` (matmuls
 and convolutions, forward and backward, 2 FLOPs per multiply-add; elementwise
 ops are not counted), per phase (the FLOPs since the previous optimiser step,
 named by the optimiser that closes the phase) and per network.
@@ -33,7 +33,6 @@ import pathlib
 import platform
 import resource
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -41,16 +40,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from torch import nn
 from torch.nn.modules.module import register_module_forward_hook, register_module_forward_pre_hook
 from torch.optim.optimizer import register_optimizer_step_post_hook
 from torch.utils.flop_counter import FlopCounterMode
 
-from director import agent as agents
 from director import config as cfg
 from director.envs import make_env
-from director.run.driver import ActionSpace
-from director.run.train import env_options, setup_torch
+from director.run.build import env_options, make_agent, setup_torch
+from director.spaces import ActionSpace
 
 DEFAULT_PRESETS = ("pinpad", "small")
 POLICY_BATCH = 4
@@ -115,7 +112,7 @@ def policy_observations(batch: dict[str, np.ndarray], n: int) -> dict[str, np.nd
 # FLOPs.
 
 def count_train_flops(agent, batch: dict[str, np.ndarray], depth: int = 2) -> dict[str, Any]:
-    """Runs one `agent.train(batch)` under the FLOP counter (this is a real update).
+    """Runs one `agent.update(batch)` under the FLOP counter (this is a real update).
 
     Returns
       `total`: FLOPs of the whole update, forward and backward;
@@ -131,7 +128,7 @@ def count_train_flops(agent, batch: dict[str, np.ndarray], depth: int = 2) -> di
         rest of the total.
     """
     names = {id(opt.opt): name for name, opt in agent.optimizers().items()}
-    groups = {id(m): ".".join(name.split(".")[:depth]) for name, m in agent.named_modules() if name}
+    groups = {id(m): ".".join(name.split(".")[:depth]) for name, m in agent.nets.named_modules() if name}
     counter = FlopCounterMode(display=False)
     marks: list[tuple[str, int]] = []
     forward: dict[str, int] = {}
@@ -154,7 +151,7 @@ def count_train_flops(agent, batch: dict[str, np.ndarray], depth: int = 2) -> di
                register_module_forward_hook(leave)]
     try:
         with counter:
-            agent.train(batch)
+            agent.update(batch)
     finally:
         for handle in handles:
             handle.remove()
@@ -258,10 +255,6 @@ def _code_version() -> dict[str, Any]:
 # ---------------------------------------------------------------------------
 # The command.
 
-class AgentUnavailable(RuntimeError):
-    """The agent named by the config cannot be built or has nothing to benchmark."""
-
-
 def parse_args(argv: list[str]) -> tuple[list[str], dict[str, Any], dict[str, Any]]:
     """argv -> (presets, config overrides, benchmark options)."""
     names, overrides = cfg.parse_overrides(argv)
@@ -274,16 +267,6 @@ def parse_args(argv: list[str]) -> tuple[list[str], dict[str, Any], dict[str, An
     return names or list(DEFAULT_PRESETS), overrides, options
 
 
-def build_agent(config, obs_space, act_space: ActionSpace):
-    """make_agent, with a clear message when the named agent cannot be built yet."""
-    try:
-        return agents.make_agent(config, obs_space, act_space)
-    except ImportError as error:
-        raise AgentUnavailable(
-            f"the '{config.agent}' agent cannot be built ({type(error).__name__}: {error}); "
-            "benchmark another one with --agent, e.g. --agent dreamer") from error
-
-
 def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
     """Builds the agent and measures it; returns the figures (the JSON layout)."""
     device = setup_torch(config)
@@ -291,9 +274,10 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     env = make_env(config.task, **env_options(config))
     obs_space, act_space = env.observation_space, ActionSpace(env.action_space)
     env.close()
-    agent = build_agent(config, obs_space, act_space)
-    if not isinstance(agent, nn.Module):
-        raise AgentUnavailable(f"the '{config.agent}' agent has no networks to benchmark")
+    agent = make_agent(config, obs_space, act_space, device)
+    if not agent.optimizers():
+        raise cfg.ConfigError(f"the '{config.agent}' agent has no networks to benchmark; "
+                              "benchmark another one with --agent, e.g. --agent dreamer")
     rng = np.random.default_rng(config.seed)
     batch = synthetic_batch(obs_space, act_space, config.batch_size, config.replay.chunk, rng)
     load_before = os.getloadavg()
@@ -301,9 +285,9 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     flops = count_train_flops(agent, batch)  # also the first warm-up step
     sync()
     for _ in range(options["warmup"] - 1):
-        agent.train(batch)
+        agent.update(batch)
     sync()
-    train = _summary(time_calls(lambda: agent.train(batch), options["steps"], options["seconds"], sync))
+    train = _summary(time_calls(lambda: agent.update(batch), options["steps"], options["seconds"], sync))
 
     obs = policy_observations(synthetic_batch(obs_space, act_space, POLICY_BATCH, 1, rng), POLICY_BATCH)
     carry = {"state": None}
@@ -328,7 +312,7 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     every, envs = config.train.train_every, config.env.amount
     # One update per `train_every` env steps = train_every / envs policy calls (env time not included).
     learner_bound = every / (train["s_per_call"] + every / envs * policy["s_per_call"])
-    params = {name: sum(p.numel() for p in module.parameters()) for name, module in agent.named_children()}
+    params = {name: sum(p.numel() for p in module.parameters()) for name, module in agent.nets.named_children()}
     return {
         "agent": config.agent, "task": config.task, "presets": presets, "code": _code_version(),
         "overrides": {k: v for k, v in overrides.items()},
@@ -401,18 +385,13 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str]) -> int:
-    from director.cli import check_values
     if any(token in ("-h", "--help") for token in argv):
         print(__doc__.strip())
         return 0
     presets, overrides, options = parse_args(list(argv))
     config = cfg.build(presets, overrides)
-    check_values(config)
-    try:
-        result = run(config, options, presets, overrides)
-    except AgentUnavailable as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    cfg.check_values(config)
+    result = run(config, options, presets, overrides)
     print(format_table(result))
     if options["json"]:
         path = pathlib.Path(options["json"])

@@ -22,26 +22,6 @@ from director.checkpoint import CheckpointError, StorageError
 
 DEFAULT_PRESETS = ("pinpad", "small")
 ALIASES = {"steps": "train.steps"}
-PRECISIONS = ("32", "bf16")
-
-
-def check_values(config: cfg.Config) -> None:
-    """Checks values whose accepted set the defaults' types cannot express."""
-    from director.agent import AGENTS
-    from director.envs import find_suite
-
-    def need(ok: bool, key: str, accepted: str):
-        if not ok:
-            raise cfg.ConfigError(f"config value {key}={config[key]!r} is not accepted; accepted: {accepted}")
-
-    need(config.agent in AGENTS, "agent", ", ".join(AGENTS))
-    need(config.precision in PRECISIONS, "precision", ", ".join(PRECISIONS))
-    need(re.fullmatch(r"auto|cpu|cuda(:\d+)?", config.device) is not None, "device", "auto, cpu, cuda, cuda:N")
-    need(config.env.parallel in ("process", "none"), "env.parallel", "process, none")
-    need(config.env.amount >= 1, "env.amount", "an integer >= 1")
-    need(config.batch_size >= 1, "batch_size", "an integer >= 1")
-    need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")
-    find_suite(config.task)  # raises with the known tasks
 
 
 def resolve_run(argv: list[str]) -> tuple[cfg.Config, pathlib.Path]:
@@ -68,16 +48,16 @@ def resolve_run(argv: list[str]) -> tuple[cfg.Config, pathlib.Path]:
             print(f"[config] {key}: {old!r} -> {new!r} (changed by this command line)")
     else:
         config = requested.update({"logdir": str(logdir)})
-    check_values(config)
+    cfg.check_values(config)
     return config, logdir
 
 
 def cmd_train(argv: list[str]) -> int:
     config, logdir = resolve_run(argv)
     config.save(logdir / "config.yaml")
-    from director.run.train import train
+    from director.run.build import train
     print(f"[train] agent {config.agent}, task {config.task}, logdir {logdir}")
-    train(config, logdir)
+    train(config)
     return 0
 
 

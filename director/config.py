@@ -6,7 +6,12 @@ a new config. Every key and every value's type is fixed by the `defaults`
 block, so a typo or a wrong type fails before any work starts.
 
 Override keys are dotted paths (`rssm.deter`) or regular expressions over
-dotted paths that must match a whole path (`.*\\.units`).
+dotted paths that must match a whole path (`.*\\.units`). Keys of earlier
+versions that a saved config may hold are renamed (with a warning) or, when
+removed, dropped if they hold the only value they could have.
+
+`config.tracked()` is a copy that records which values are read (`.reads`),
+so a test can tell which keys a code path uses.
 """
 
 from __future__ import annotations
@@ -14,12 +19,35 @@ from __future__ import annotations
 import difflib
 import pathlib
 import re
+import warnings
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import yaml
 
 PRESETS_FILE = pathlib.Path(__file__).with_name("configs.yaml")
+
+# Accepted values that the defaults' types cannot express (checked by `check_values`).
+AGENTS = ("director", "dreamer", "random")
+PRECISIONS = ("32", "bf16")
+REWARD_TRANSFORMS = ("off", "sign", "tanh", "symlog")
+
+# Keys of earlier versions: old key (or group) -> the keys (or groups) it became.
+RENAMED = {
+    "train.eval_every": ("train.save_every", "train.video_every"),
+    "encdec_kl": ("goal_beta",),
+    "encdec_opt": ("goal_opt",),
+}
+# Removed keys -> (the only value they could have, why they are gone).
+_HEAD_INPUTS = (["deter", "stoch"], "the networks' inputs are fixed by the model (docs/configs.md)")
+REMOVED = {
+    "train.expl_until": (0, "there is no separate exploration policy: the agent always acts with its own"),
+    "env.discretize": (0, "no env discretises its actions"),
+    "decoder.image_dist": ("mse", "the image decoder's loss is always the summed squared error"),
+    "decoder.inputs": _HEAD_INPUTS, "reward_head.inputs": _HEAD_INPUTS, "cont_head.inputs": _HEAD_INPUTS,
+    "actor.inputs": _HEAD_INPUTS, "critic.inputs": _HEAD_INPUTS,
+    "goal_encoder.inputs": (["goal"], _HEAD_INPUTS[1]), "goal_decoder.inputs": (["skill"], _HEAD_INPUTS[1]),
+}
 
 
 class ConfigError(ValueError):
@@ -119,19 +147,62 @@ def coerce(key: str, value: Any, default: Any) -> Any:
     raise ConfigError(f"config key '{key}' has an unsupported default {default!r}")
 
 
+def upgrade(key: str, value: Any, renamed: set[str], source: str) -> list[str]:
+    """The current keys for a key of a (possibly older) config; [] for a removed key at its only value.
+
+    The old names of renamed keys are added to `renamed`.
+    """
+    for old, new in RENAMED.items():
+        if key == old or key.startswith(old + "."):
+            renamed.add(old)
+            return [name + key[len(old):] for name in new]
+    if key in REMOVED:
+        only, why = REMOVED[key]
+        if value != only:
+            raise ConfigError(f"{source}: config key '{key}' was removed ({why}); got {value!r}")
+        return []
+    return [key]
+
+
 class Config:
     """An immutable tree of config values with attribute and item access."""
 
     def __init__(self, tree: Mapping | None = None, **values):
         flat = flatten(dict(tree or {}, **values))
         object.__setattr__(self, "_flat", flat)
+        object.__setattr__(self, "_prefix", "")     # the path of this subtree, for `reads`
+        object.__setattr__(self, "_reads", None)    # set of read paths, when tracked
+
+    def _derived(self, flat: dict[str, Any], prefix: str) -> Config:
+        new = Config()
+        object.__setattr__(new, "_flat", flat)
+        object.__setattr__(new, "_prefix", prefix)
+        object.__setattr__(new, "_reads", self._reads)
+        return new
 
     # --- access -----------------------------------------------------------
+    def tracked(self) -> Config:
+        """A copy that records the paths of the values read from it and its subtrees in `reads`."""
+        new = self._derived(dict(self._flat), self._prefix)
+        object.__setattr__(new, "_reads", set())
+        return new
+
+    @property
+    def reads(self) -> set[str]:
+        return set(self._reads or ())
+
+    def _read(self, paths) -> None:
+        if self._reads is not None:
+            self._reads.update(self._prefix + path for path in paths)
+
     @property
     def flat(self) -> dict[str, Any]:
         return dict(self._flat)
 
     def to_dict(self) -> dict:
+        """The tree as nested dicts; for a subtree (`config.retnorm.to_dict()`) this reads every value."""
+        if self._prefix:
+            self._read(self._flat)
         return unflatten(self._flat)
 
     def __getattr__(self, name: str) -> Any:
@@ -141,13 +212,14 @@ class Config:
 
     def __getitem__(self, name: str) -> Any:
         if name in self._flat:
+            self._read([name])
             value = self._flat[name]
             return list(value) if isinstance(value, list) else value
         prefix = name + "."
         sub = {k[len(prefix):]: v for k, v in self._flat.items() if k.startswith(prefix)}
         if not sub:
             raise KeyError(f"no config key '{name}'")
-        return Config(unflatten(sub))
+        return self._derived(sub, self._prefix + prefix)
 
     def get(self, name: str, default: Any = None) -> Any:
         try:
@@ -179,13 +251,15 @@ class Config:
     # --- changes ----------------------------------------------------------
     def update(self, updates: Mapping, source: str = "override") -> Config:
         """Returns a copy with `updates` applied (nested, dotted or regex keys)."""
-        flat = dict(self._flat)
-        for key, value in flatten(updates).items():
-            for path in self._resolve(key, source):
-                flat[path] = coerce(path, value, self._flat[path])
-        new = Config()
-        object.__setattr__(new, "_flat", flat)
-        return new
+        flat, renamed = dict(self._flat), set()
+        for old_key, value in flatten(updates).items():
+            for key in upgrade(old_key, value, renamed, source):
+                for path in self._resolve(key, source):
+                    flat[path] = coerce(path, value, self._flat[path])
+        for old in sorted(renamed):
+            warnings.warn(f"{source}: config key '{old}' is now {' and '.join(map(repr, RENAMED[old]))}",
+                          FutureWarning, stacklevel=2)
+        return self._derived(flat, self._prefix)
 
     def _resolve(self, key: str, source: str) -> list[str]:
         if key in self._flat:
@@ -237,6 +311,26 @@ def build(names: Iterable[str] = (), overrides: Mapping | None = None) -> Config
     if overrides:
         config = config.update(overrides)
     return config
+
+
+def check_values(config: Config) -> None:
+    """Checks values whose accepted set the defaults' types cannot express."""
+    from director.envs import find_suite
+
+    def need(ok: bool, key: str, accepted: str):
+        if not ok:
+            raise ConfigError(f"config value {key}={config[key]!r} is not accepted; accepted: {accepted}")
+
+    need(config.agent in AGENTS, "agent", ", ".join(AGENTS))
+    need(config.precision in PRECISIONS, "precision", ", ".join(PRECISIONS))
+    need(re.fullmatch(r"auto|cpu|cuda(:\d+)?", config.device) is not None, "device", "auto, cpu, cuda, cuda:N")
+    need(config.env.parallel in ("process", "none"), "env.parallel", "process, none")
+    need(config.env.amount >= 1, "env.amount", "an integer >= 1")
+    need(config.batch_size >= 1, "batch_size", "an integer >= 1")
+    need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")
+    need(config.transform_rewards in REWARD_TRANSFORMS, "transform_rewards", ", ".join(REWARD_TRANSFORMS))
+    need(not config.compile, "compile", "false (torch.compile is not implemented yet)")
+    find_suite(config.task)  # raises with the known tasks
 
 
 def parse_value(text: str) -> Any:

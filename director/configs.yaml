@@ -15,7 +15,7 @@ defaults:
   device: auto               # auto | cpu | cuda | cuda:N
   precision: '32'            # '32' | bf16 (autocast, on CPU too)
   threads: 0                 # torch threads; 0 = 1 when env workers run in processes, else torch's default
-  compile: false             # torch.compile the train step's networks
+  compile: false             # torch.compile the train step's networks (not implemented yet: only false)
   batch_size: 16
 
   env:
@@ -26,7 +26,6 @@ defaults:
     camera: -1
     gray: false
     length: 0                # 0 = the suite's own episode length
-    discretize: 0
     lives: false
     sticky: true
     episodic: true
@@ -50,9 +49,9 @@ defaults:
     eval_fill: 10000
     pretrain: 1
     log_every: 10000
-    eval_every: 30000        # video and checkpoint period
+    save_every: 30000        # checkpoint period
+    video_every: 30000       # period of the episode videos (env 0's next episode)
     report_every: 0          # agent reports (open-loop and goal videos); 0 = with every log
-    expl_until: 0
     keep_checkpoints: 3
     max_nonfinite: 10        # consecutive non-finite losses before training stops
     log_keys_video: [image]
@@ -63,18 +62,18 @@ defaults:
   # World model (spec §1).
   rssm: {units: 1024, deter: 1024, stoch: 32, classes: 32, act: elu, norm: layer, initial: learned2, unimix: 0.0}
   encoder: {cnn_keys: '.*', mlp_keys: '.*', cnn_depth: 64, cnn_kernels: [4, 4, 4, 4], mlp_layers: 4, mlp_units: 512, act: elu, norm: layer}
-  decoder: {cnn_keys: '.*', mlp_keys: '.*', cnn_depth: 64, cnn_kernels: [5, 5, 6, 6], mlp_layers: 4, mlp_units: 512, act: elu, norm: layer, image_dist: mse, inputs: [deter, stoch]}
-  reward_head: {layers: 4, units: 512, act: elu, norm: layer, dist: symlog, outscale: 0.1, inputs: [deter, stoch]}
-  cont_head: {layers: 4, units: 512, act: elu, norm: layer, dist: binary, outscale: 0.1, inputs: [deter, stoch]}
+  decoder: {cnn_keys: '.*', mlp_keys: '.*', cnn_depth: 64, cnn_kernels: [5, 5, 6, 6], mlp_layers: 4, mlp_units: 512, act: elu, norm: layer}
+  reward_head: {layers: 4, units: 512, act: elu, norm: layer, dist: symlog, outscale: 0.1}
+  cont_head: {layers: 4, units: 512, act: elu, norm: layer, dist: binary, outscale: 0.1}
   loss_scales: {kl: 1.0, image: 1.0, vector: 1.0, reward: 1.0, cont: 1.0}
   model_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
   wmkl: {impl: mult, scale: 0.1, target: 3.5, min: 1.0e-5, max: 1.0, vel: 0.1}
   wmkl_balance: 0.8
-  transform_rewards: 'off'
+  transform_rewards: 'off'  # off | sign | tanh | symlog, applied to every reward the agent sees
 
   # Actor-critic (spec §4), shared by worker, manager and the flat Dreamer.
-  actor: {layers: 4, units: 512, act: elu, norm: layer, minstd: 0.03, maxstd: 1.0, outscale: 0.1, unimix: 0.01, inputs: [deter, stoch]}
-  critic: {layers: 4, units: 512, act: elu, norm: layer, dist: symlog, outscale: 0.1, inputs: [deter, stoch]}
+  actor: {layers: 4, units: 512, act: elu, norm: layer, minstd: 0.03, maxstd: 1.0, outscale: 0.1, unimix: 0.01}
+  critic: {layers: 4, units: 512, act: elu, norm: layer, dist: symlog, outscale: 0.1}
   actor_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
   critic_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
   actor_dist_disc: onehot
@@ -107,10 +106,10 @@ defaults:
   worker_inputs: [deter, stoch, goal]
   worker_report_horizon: 64
   goal_reward: cosine_max
-  goal_encoder: {layers: 4, units: 512, act: elu, norm: layer, dist: onehot, outscale: 0.1, unimix: 0.0, inputs: [goal]}
-  goal_decoder: {layers: 4, units: 512, act: elu, norm: layer, dist: mse, outscale: 0.1, inputs: [skill]}
-  encdec_kl: {impl: mult, scale: 0.0, target: 10.0, min: 1.0e-5, max: 1.0, vel: 0.1}
-  encdec_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
+  goal_encoder: {layers: 4, units: 512, act: elu, norm: layer, dist: onehot, outscale: 0.1, unimix: 0.0}
+  goal_decoder: {layers: 4, units: 512, act: elu, norm: layer, dist: mse, outscale: 0.1}
+  goal_beta: {impl: mult, scale: 0.0, target: 10.0, min: 1.0e-5, max: 1.0, vel: 0.1}
+  goal_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
   vae_replay: true
   goal_kl: true
   expl_rew: adver
@@ -133,7 +132,8 @@ small:
   train.train_fill: 5000
   train.eval_fill: 1000
   train.log_every: 2000
-  train.eval_every: 10000
+  train.save_every: 10000
+  train.video_every: 10000
   train.report_every: 10000
   replay.size: 500000
 
@@ -159,7 +159,7 @@ bench_medium:
 debug:
   threads: 1
   env: {length: 100, restart: false, amount: 2, parallel: none}
-  train: {eval_every: 300, log_every: 300, train_fill: 100, eval_fill: 100, train_every: 30, train_steps: 1}
+  train: {save_every: 300, video_every: 300, log_every: 300, train_fill: 100, eval_fill: 100, train_every: 30, train_steps: 1}
   batch_size: 8
   replay: {size: 500, chunk: 12}
   encoder.cnn_depth: 16

@@ -37,13 +37,13 @@ class GoalAutoencoder(nn.Module):
                             unimix=e.unimix)
         self.dec = nets.MLP(math.prod(self.skill_shape), (deter,), d.layers, d.units, d.act, d.norm, d.dist,
                             d.outscale)
-        k = config.encdec_kl
+        k = config.goal_beta
         self.use_kl = config.goal_kl
         self.kl_adapt = AutoAdapt((), k.target, k.min, k.max, k.vel, impl=k.impl, scale=k.scale)
         if config.adver_impl not in EXPL_REWARDS:
             raise ValueError(f"unknown adver_impl '{config.adver_impl}'; known: {', '.join(EXPL_REWARDS)}")
         self.expl_impl = config.adver_impl
-        o = config.encdec_opt
+        o = config.goal_opt
         self.opt = Optimizer("goal", [self.enc, self.dec], o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
 
     def encode(self, goal: torch.Tensor) -> OneHotDist:

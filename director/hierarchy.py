@@ -1,94 +1,41 @@
-"""Director (spec §3): a manager that picks goals every K steps and a worker that reaches them.
+"""Director: a manager that picks goals every K steps and a worker that reaches them (docs/algorithm.md).
 
-The manager chooses a code z of the goal autoencoder every K = 8 steps from
-the current model state; the decoded goal (a deter vector) conditions the
-worker until the next choice. Both learn from one imagined rollout of H = 16
-steps: the worker on `split_traj` (two K-step segments, goal reward), the
-manager on `abstract_traj` (3 abstract states, extrinsic + exploration reward).
-
-Trajectories are time-major, `[H+1, N, ...]` (see actor_critic.py).
+The manager chooses a skill z, a code of the goal autoencoder, every K = 8 steps from the current
+model state; the decoded goal (a deter vector) conditions the worker until the next choice. Both
+learn from one imagined rollout of H = 16 steps: the worker on the split trajectory (two K-step
+segments, goal reward), the manager on the abstract trajectory (3 abstract states, extrinsic and
+exploration rewards). Trajectories are time-major, `[H+1, N, ...]` (director/trajectory.py).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
-from director.actor_critic import ImagActorCritic, cumulative_weight
+from director.actor_critic import ImagActorCritic
 from director.agent import LatentAgent
 from director.config import ConfigError
 from director.goal_autoencoder import GoalAutoencoder
 from director.goal_rewards import STEPWISE, goal_reward, resolve
+from director.trajectory import abstract_traj, split_traj
 from director.world_model import WorldModel, imagine
 
 REWARDS = ("extr", "expl", "goal")
+SUCCESS = 0.7  # a goal reward above this counts as reaching the goal (diagnostics only)
 
 
-def split_traj(traj: dict[str, torch.Tensor], k: int, discount: float) -> dict[str, torch.Tensor]:
-    """Worker view (spec §3.5): [L+1, N] -> [K+1, (L/K)·N] overlapping K-step segments.
-
-    Segment j covers states K·j .. K·j+K (index K is shared by neighbours);
-    segments are stacked segment-major on the batch axis. Rewards get a leading
-    zero before cutting, then drop it, so each segment keeps the K rewards for
-    arriving at K·j+1 .. K·j+K. The last goal of each segment is replaced by
-    its first, so the bootstrap value is evaluated with the goal the worker
-    followed. The weight restarts at each segment's first cont (quirk).
-    """
-    steps = traj["action"].shape[0] - 1
-    if steps % k:
-        raise ValueError(f"imagined trajectory of {steps} steps does not split into segments of {k}")
-    segments = steps // k
-    out = {}
-    for key, value in traj.items():
-        reward = key.startswith("reward_")
-        if reward:
-            value = torch.cat([torch.zeros_like(value[:1]), value], 0)
-        windows = torch.stack([value[j * k: j * k + k + 1] for j in range(segments)], 1)  # [K+1, S, N, ...]
-        value = windows.reshape(k + 1, segments * value.shape[1], *value.shape[2:])
-        out[key] = value[1:] if reward else value
-    if "goal" in out:
-        out["goal"] = torch.cat([out["goal"][:-1], out["goal"][:1]], 0)
-    out["weight"] = cumulative_weight(out["cont"], discount)
-    return out
-
-
-def abstract_traj(traj: dict[str, torch.Tensor], k: int, discount: float) -> dict[str, torch.Tensor]:
-    """Manager view (spec §3.6): [L+1, N] -> [L/K+1, N] states s_0, s_K, ..., s_L.
-
-    The action is the skill; reward R_j = (1/K)·Σ_i w_{j,i}·r_{Kj+i} with
-    w_{j,i} = Π_{m<=i} cont_{Kj+m} (an average, restarting each segment);
-    cont_j = Π of the segment's continuations; one manager step is discounted
-    once by γ.
-    """
-    steps = traj["action"].shape[0] - 1
-    if steps % k:
-        raise ValueError(f"imagined trajectory of {steps} steps does not split into segments of {k}")
-    segments, n = steps // k, traj["cont"].shape[1]
-    cont = traj["cont"]
-    weights = torch.cumprod(cont[:-1].reshape(segments, k, n), 1)  # [S, K, N]
-    out = {}
-    for key, value in traj.items():
-        if key.startswith("reward_"):
-            out[key] = (weights * value.reshape(segments, k, n)).mean(1)
-        elif key not in ("cont", "weight", "action"):
-            out[key] = value[::k]
-    out["action"] = traj["skill"][::k]
-    out["cont"] = torch.cat([cont[:1], cont[1:].reshape(segments, k, n).prod(1)], 0)
-    out["weight"] = cumulative_weight(out["cont"], discount)
-    return out
-
-
-def code_usage(skill: torch.Tensor) -> torch.Tensor:
-    """Entropy (nats) of the codes chosen across the batch, averaged over latents: skill [N, L, C]."""
+def skill_usage(skill: torch.Tensor) -> torch.Tensor:
+    """Entropy (nats) of the skills chosen across the batch, averaged over latents: skill [N, L, C]."""
     freq = skill.float().mean(0)  # [L, C]
     return -(freq * torch.log(freq.clamp(min=1e-12))).sum(-1).mean()
 
 
 class Director(LatentAgent):
-    def __init__(self, config, obs_space, act_space):
-        super().__init__(config, obs_space, act_space)
-        self.wm = WorldModel(config, obs_space, act_space.shape[0])
+    def __init__(self, config, obs_space, act_space, device):
+        super().__init__(config, obs_space, act_space, device)
+        self.wm = self.own("wm", WorldModel(config, obs_space, act_space.shape[0]))
         deter, feat = config.rssm.deter, self.wm.rssm.feat_dim
         self.goal_name = resolve(config.goal_reward)
         self.env_k, self.imag_k = config.env_skill_duration, config.train_skill_duration
@@ -106,32 +53,49 @@ class Director(LatentAgent):
                                   f"got {config[key]!r}")
         self.manager_rews = {k: config.manager_rews[k] for k in REWARDS}
         self.worker_rews = {k: config.worker_rews[k] for k in REWARDS}
-        # Without the autoencoder's codes (appendix B ablation) the autoencoder is still trained, as
+        # Without the autoencoder's skills (appendix B ablation) the autoencoder is still trained, as
         # the source of the exploration reward; the manager then emits goals in (-1, 1)^D directly.
-        self.goal_ae = GoalAutoencoder(config, deter)
+        self.goal_ae = self.own("goal_ae", GoalAutoencoder(config, deter))
         self.skill_shape = tuple(config.skill_shape) if self.use_ae else (deter,)
-        self.manager = ImagActorCritic(config, feat, ["deter", "stoch"], self.skill_shape, self.use_ae,
-                                       self.manager_rews, "reinforce", config.manager_actent)
-        grad = config.actor_grad_disc if act_space.discrete else config.actor_grad_cont
+        self.manager = self.own("manager", ImagActorCritic(
+            config, in_dim=feat, inputs=["deter", "stoch"], act_shape=self.skill_shape, discrete=self.use_ae,
+            scales=self.manager_rews, grad="reinforce", actent_target=config.manager_actent))
         inputs = list(config.worker_inputs)
-        worker_dim = sum({"deter": deter, "stoch": feat - deter, "goal": deter, "delta": deter}[k] for k in inputs)
-        self.worker = ImagActorCritic(config, worker_dim, inputs, act_space.shape, act_space.discrete,
-                                      self.worker_rews, grad)
+        sizes = {"deter": deter, "stoch": feat - deter, "goal": deter, "delta": deter}
+        self.worker = self.own("worker", ImagActorCritic(
+            config, in_dim=sum(sizes[k] for k in inputs), inputs=inputs, act_shape=act_space.shape,
+            discrete=act_space.discrete, scales=self.worker_rews,
+            grad=config.actor_grad_disc if act_space.discrete else config.actor_grad_cont))
         self.has_image = bool(self.wm.decoder.cnn_keys)
+        self.nets.to(self.device)
 
-    # --- the hierarchical policy (spec §3.2) ------------------------------
+    # --- acting (Algorithm 1, lines 3-7; algorithm.md §3) -----------------
     def initial_carry(self, n: int) -> dict[str, torch.Tensor]:
-        deter = self.config.rssm.deter
-        carry = {"step": torch.zeros(n, dtype=torch.int64, device=self.device),
-                 "skill": torch.zeros(n, *self.skill_shape, device=self.device),
-                 "goal": torch.zeros(n, deter, device=self.device)}
-        if self.has_image:
-            shape = self.wm.decoder.shapes[self.wm.decoder.cnn_keys[0]]
-            carry["goal_image"] = torch.zeros(n, *shape, device=self.device)
-        return carry
+        """Per env: the goal clock `step` (on the host), the current skill and goal."""
+        return {"step": torch.zeros(n, dtype=torch.int64),
+                "skill": torch.zeros(n, *self.skill_shape, device=self.device),
+                "goal": torch.zeros(n, self.config.rssm.deter, device=self.device)}
+
+    def act(self, latent, carry, is_first, mode: str, video: bool):
+        step = carry["step"].cpu()  # a no-op, except for a carry restored from an older checkpoint
+        if self.reset_clock:  # each env's goal clock restarts with its episode (docs/configs.md)
+            step = torch.where(is_first, torch.zeros_like(step), step)
+        due = step % self.env_k == 0  # [N] bool, on the host: deciding needs no device sync
+        carry = dict(carry)
+        if due.any():
+            skill, goal = self._propose(latent, sample=not (self.greedy_manager and mode == "eval"))
+            due = due.to(self.device)
+            carry["skill"] = torch.where(due.reshape(-1, *([1] * (skill.ndim - 1))), skill.float(), carry["skill"])
+            carry["goal"] = torch.where(due[:, None], goal.float(), carry["goal"])
+        dist = self.worker.policy(self._worker_state(latent, carry["goal"]))
+        outputs = {"action": dist.mode() if mode == "eval" else dist.sample()}
+        if video and self.has_image:
+            outputs["log_goal"] = self.goal_image(carry["goal"]).float()
+        carry["step"] = step + 1
+        return outputs, carry
 
     def _propose(self, latent, sample: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-        """Manager code (or direct goal) and the decoded goal at `latent`."""
+        """The manager's skill (or direct goal) at `latent` and the goal it decodes to."""
         dist = self.manager.policy(latent)
         skill = dist.sample() if sample else dist.mode()
         goal = self.goal_ae.decode(skill) if self.use_ae else skill
@@ -148,50 +112,39 @@ class Director(LatentAgent):
         goal = goal.to(self.wm.rssm.initial.dtype)
         return self.wm.decode_image({"deter": goal, "stoch": self.wm.rssm.get_stoch(goal)})
 
-    def act(self, latent, carry, is_first, mode: str):
-        step = carry["step"]
-        if self.reset_clock:  # each env's goal clock restarts with its episode (docs/configs.md)
-            step = torch.where(is_first.bool(), torch.zeros_like(step), step)
-        update = step % self.env_k == 0
-        carry = dict(carry)
-        if bool(update.any()):
-            greedy = self.greedy_manager and mode == "eval"
-            skill, goal = self._propose(latent, sample=not greedy)
-            mask = update.reshape(-1, *([1] * (skill.ndim - 1)))
-            carry["skill"] = torch.where(mask, skill.float(), carry["skill"])
-            carry["goal"] = torch.where(update[:, None], goal.float(), carry["goal"])
-            if self.has_image:
-                image = self.goal_image(carry["goal"]).float()
-                carry["goal_image"] = torch.where(update[:, None, None, None], image, carry["goal_image"])
-        dist = self.worker.policy(self._worker_state(latent, carry["goal"]))
-        action = dist.mode() if mode == "eval" else dist.sample()
-        carry["step"] = step + 1
-        outputs = {"action": action}
-        if self.has_image:
-            outputs["log_goal"] = carry["goal_image"]
-        return outputs, carry
+    # --- learning (Algorithm 1, lines 13-19; algorithm.md §8) -------------
+    def update_behavior(self, post, data) -> dict[str, Any]:
+        """Goal autoencoder, imagination, rewards, worker, manager, diagnostics, in this order."""
+        start = {k: v.reshape(-1, *v.shape[2:]) for k, v in post.items()}  # [B*T, ...]
+        metrics = self.goal_ae.train_step(start["deter"], self.autocast)  # eq. 4, before the policies
+        traj = self.imagine(start, data["is_terminal"].reshape(-1))
+        metrics.update(self.update_worker(traj))
+        metrics.update(self.update_manager(traj))
+        metrics.update(self.diagnostics(traj))
+        return metrics
 
-    # --- training (spec §3.8) ---------------------------------------------
-    def imagine_carry(self, start, is_terminal) -> dict[str, torch.Tensor]:
-        """Rolls the hierarchy out for H steps from N starts; goals switch at t = 0, K, 2K."""
-        n = is_terminal.shape[0]
-        carry = {"skill": None, "goal": None}
-        t = 0
+    def imagine(self, start, is_terminal) -> dict[str, torch.Tensor]:
+        """H steps of the hierarchy from N starts, with their rewards (algorithm.md §4, §5).
 
-        def policy(state):
-            nonlocal t
-            if t % self.imag_k == 0:  # every imagined trajectory shares the clock
-                carry["skill"], carry["goal"] = self._propose(state)
-            t += 1
-            dist = self.worker.policy(self._worker_state(state, carry["goal"]))
-            return dist.rsample(), {"skill": carry["skill"].float(), "goal": carry["goal"].float(),
-                                    "step": torch.full((n,), t, device=self.device)}
+        The manager proposes at t = 0, K, 2K, ...; the worker's actions keep their
+        reparameterised gradient when it learns by backpropagation.
+        """
+        goal = {}
 
-        return imagine(self.wm, policy, start, is_terminal, self.horizon, self.imag_discount)
+        def policy(state, t):
+            if t % self.imag_k == 0:
+                goal["skill"], goal["goal"] = self._propose(state)
+            action = self.worker.policy(self._worker_state(state, goal["goal"])).rsample()
+            return action, {"skill": goal["skill"].float(), "goal": goal["goal"].float()}
 
-    def _rewards(self, traj) -> dict[str, torch.Tensor]:
-        """reward_extr / reward_expl / reward_goal [H, N] for arriving at s_1 .. s_H (spec §3.4)."""
-        needed = {k for k in REWARDS if self.manager_rews[k] or self.worker_rews[k]} | {"goal"}
+        with self.autocast(), torch.set_grad_enabled(self.worker.grad == "backprop"):
+            traj = imagine(self.wm, policy, start, is_terminal, self.horizon, self.imag_discount)
+            traj.update(self.rewards(traj))
+        return {k: v.float() if v.is_floating_point() else v for k, v in traj.items()}
+
+    def rewards(self, traj) -> dict[str, torch.Tensor]:
+        """reward_extr (head), reward_expl (eq. 6), reward_goal (eq. 8), [H, N] for arriving at s_1 .. s_H."""
+        needed = {k for k in REWARDS if self.manager_rews[k] or self.worker_rews[k]}
         rewards = {}
         if "extr" in needed:
             reward = self.wm.predict({k: traj[k][1:] for k in ("deter", "stoch")}, "reward")
@@ -202,37 +155,37 @@ class Director(LatentAgent):
         rewards["reward_goal"] = goal_reward(self.goal_name, traj["goal"], traj["deter"], skill, self.goal_ae)
         return rewards
 
-    def train_behavior(self, post, data) -> dict[str, Any]:
-        start = {k: v.reshape(-1, *v.shape[2:]) for k, v in post.items()}  # [B*T, ...]
-        is_terminal = data["is_terminal"].reshape(-1)
-        metrics = self.goal_ae.train_step(start["deter"], self.autocast)  # spec §2, before the policies
-        backprop = self.worker.grad == "backprop"
-        with self.autocast(), torch.set_grad_enabled(backprop):
-            traj = self.imagine_carry(start, is_terminal)
-            traj.update(self._rewards(traj))
-        traj = {k: v.float() if v.is_floating_point() else v for k, v in traj.items()}
+    def update_worker(self, traj) -> dict[str, torch.Tensor]:
+        """Eqs. 10-12 for the worker on the split trajectory: K-step segments, each with one goal."""
         with self.autocast():
             wtraj = split_traj(traj, self.imag_k, self.discount)
             wtraj["delta"] = wtraj["goal"] - wtraj["deter"]
-            metrics.update({f"worker_{k}": v for k, v in self.worker.update(wtraj).items()})
+            return {f"worker_{k}": v for k, v in self.worker.update(wtraj).items()}
+
+    def update_manager(self, traj) -> dict[str, torch.Tensor]:
+        """Eqs. 10-12 for the manager on the abstract trajectory: one step per K, skills as actions."""
+        with self.autocast():
             mtraj = abstract_traj({k: v.detach() for k, v in traj.items()}, self.imag_k, self.discount)
-            metrics.update({f"manager_{k}": v for k, v in self.manager.update(mtraj).items()})
-        goal_rew = traj["reward_goal"].detach()
-        metrics["success_manager"] = (goal_rew[-1] > 0.7).float().mean()
+            return {f"manager_{k}": v for k, v in self.manager.update(mtraj).items()}
+
+    @torch.no_grad()
+    def diagnostics(self, traj) -> dict[str, torch.Tensor]:
+        """How often goals are reached, how many skills are in use, and the mean of each reward."""
+        metrics = {"success_manager": (traj["reward_goal"][-1] > SUCCESS).float().mean()}
         if self.goal_name in STEPWISE:
             # Reaching the goal a segment pursued, at the segment's end (before the next goal is drawn).
             ends = list(range(self.imag_k, self.horizon + 1, self.imag_k))
-            pursued = traj["goal"][[e - 1 for e in ends]].detach()
-            reached = STEPWISE[self.goal_name](pursued, traj["deter"][ends].detach())
-            metrics["goal_reach_rate"] = (reached > 0.7).float().mean()
+            pursued = traj["goal"][[e - 1 for e in ends]]
+            reached = STEPWISE[self.goal_name](pursued, traj["deter"][ends])
+            metrics["goal_reach_rate"] = (reached > SUCCESS).float().mean()
         if self.use_ae:
-            metrics["code_usage"] = code_usage(traj["skill"][0])
-        for key in ("extr", "expl", "goal"):
+            metrics["skill_usage"] = skill_usage(traj["skill"][0])
+        for key in REWARDS:
             if f"reward_{key}" in traj:
-                metrics[f"reward_{key}_mean"] = traj[f"reward_{key}"].detach().mean()
+                metrics[f"reward_{key}_mean"] = traj[f"reward_{key}"].mean()
         return metrics
 
-    # --- report (spec §3.9) -----------------------------------------------
+    # --- report (algorithm.md §9) -----------------------------------------
     @torch.no_grad()
     def report(self, batch) -> dict[str, Any]:
         data = self.preprocess(batch)
@@ -260,7 +213,7 @@ class Director(LatentAgent):
                     metrics["goal_strip"] = _strip(video)
         return metrics
 
-    def _goal_video(self, start, goal) -> Any:
+    def _goal_video(self, start, goal) -> np.ndarray:
         """Rows [start; goal; worker rollout] for 1 + worker_report_horizon frames, samples on width."""
         state, frames = dict(start), []
         for _ in range(self.config.worker_report_horizon):
@@ -276,8 +229,7 @@ class Director(LatentAgent):
         return (video.clamp(0, 1) * 255).to(torch.uint8).cpu().numpy()
 
 
-def _strip(video) -> Any:
+def _strip(video: np.ndarray) -> np.ndarray:
     """A PNG-friendly summary of a goal video: frames 0, 8, 16, 32, 64 side by side."""
-    import numpy as np
     picks = [i for i in (0, 8, 16, 32, 64) if i < len(video)]
     return np.concatenate([video[i] for i in picks], axis=1)

@@ -18,6 +18,7 @@ from torch import nn
 from director import nets
 from director.dists import MSEDist, OneHotDist, kl_onehot, mode_onehot, straight_through_onehot, unimix_probs
 from director.optim import AutoAdapt, Optimizer
+from director.trajectory import cumulative_weight
 
 State = dict[str, torch.Tensor]
 
@@ -352,19 +353,18 @@ def imagine(model: WorldModel, policy, start: State, is_terminal: torch.Tensor, 
             discount: float) -> dict[str, torch.Tensor]:
     """Rolls `policy` out in the model for `horizon` steps from `start` [N] (spec §3.3).
 
-    `policy(state) -> (action, extras)` is called on s_0 .. s_H; extras (e.g. the
-    goal in use) are stacked like the states. Returns a time-major trajectory
+    `policy(state, t) -> (action, extras)` is called on s_t for t = 0 .. H; extras
+    (e.g. the goal in use) are stacked like the states. Returns a time-major trajectory
     [H+1, N, ...] with deter, stoch, logit, action, the extras, `cont`
     (cont_0 = 1 - is_terminal, then the continue head's probability) and
     `weight` = cumprod(γ·cont)/γ.
     """
-    from director.actor_critic import cumulative_weight
     state = {k: start[k] for k in ("deter", "stoch", "logit")}
     steps = []
     for t in range(horizon + 1):
         if t:
             state = model.rssm.img_step(state, steps[-1]["action"])
-        action, extras = policy(state)
+        action, extras = policy(state, t)
         steps.append({**state, "action": action, **extras})
     traj = {k: torch.stack([s[k] for s in steps]) for k in steps[0]}
     cont = model.predict({k: traj[k][1:] for k in ("deter", "stoch")}, "cont")

@@ -8,8 +8,9 @@ import torch
 import torch.nn.functional as F
 
 from director import config as cfg
-from director.actor_critic import ImagActorCritic, VFunction, cumulative_weight, lambda_return
+from director.actor_critic import ImagActorCritic, VFunction, lambda_return
 from director.dists import normal_entropy, symexp, symlog
+from director.trajectory import cumulative_weight
 
 L, N, IN = 3, 5, 4  # horizon, trajectories, input size of the toy 'deter'
 
@@ -90,17 +91,17 @@ def set_constant_output(mlp, raw):
         mlp.head.out.bias.fill_(raw)
 
 
-def test_score_uses_the_slow_net_and_next_continuation():
+def test_return_and_baseline_use_the_slow_net_and_next_continuation():
     critic = make_critic()
     set_constant_output(critic.target_net, symlog(torch.tensor(2.0)).item())  # slow value 2 everywhere
     traj = toy_traj()
-    ret, base = critic.score(traj)
+    ret, base = critic.return_and_baseline(traj)
     value = torch.full((L + 1, N), 2.0)
     torch.testing.assert_close(base, value[:-1])
     torch.testing.assert_close(ret, hand_lambda_return(traj["reward_extr"], value, traj["cont"]))
     # Without slow targets the online net scores.
     fast = make_critic(make_config(slow_target=False))
-    ret_fast, base_fast = fast.score(traj)
+    ret_fast, base_fast = fast.return_and_baseline(traj)
     online = fast.net(traj["deter"]).mean
     torch.testing.assert_close(base_fast, online[:-1])
     torch.testing.assert_close(ret_fast, hand_lambda_return(traj["reward_extr"], online, traj["cont"]))
@@ -112,13 +113,14 @@ def test_critic_regresses_symlog_return_weighted():
     traj = toy_traj(seed=1)
     traj["weight"] = torch.rand(L + 1, N)  # distinct weights per step
     before = copy.deepcopy(critic.net)
-    metrics = critic.train_step(traj)
+    metrics, targets = critic.train_step(traj)
     ret = hand_lambda_return(traj["reward_extr"], torch.full((L + 1, N), -3.0), traj["cont"])
     pred = before(traj["deter"][:-1]).pred  # raw output = prediction in symlog space
     expected = (traj["weight"][:-1] * (pred - symlog(ret)) ** 2).mean()
     torch.testing.assert_close(metrics["critic_loss"], expected)
     torch.testing.assert_close(metrics["imag_return_mean"], ret.mean())
     torch.testing.assert_close(metrics["imag_reward_mean"], traj["reward_extr"].mean())
+    assert targets is None  # the first update copies to the slow net: its targets are stale for the actor
     # The gradient is the one of that loss, w.r.t. the online net only.
     grads = torch.autograd.grad(expected, list(before.parameters()))
     for param, grad in zip(critic.net.parameters(), grads):
@@ -134,15 +136,33 @@ def test_slow_critic_copy_schedule():
     def same():
         return all(torch.equal(a, b) for a, b in zip(critic.net.parameters(), critic.target_net.parameters()))
 
-    assert int(critic.updates) == -1
-    copies = []
+    assert critic.updates == -1
+    copies, stale = [], []
     for update in range(1, 203):
-        critic.train_step(traj)
+        _, targets = critic.train_step(traj)
         if same():
             copies.append(update)
+        if targets is None:
+            stale.append(update)
     # Copies right after critic updates 1, 101 and 201 (hard copy, fraction 1.0); different in between.
-    assert copies == [1, 101, 201]
-    assert int(critic.updates) == 2  # counter reset at update 201, then +1 per update
+    assert copies == stale == [1, 101, 201]
+    assert critic.updates == 2  # counter reset at update 201, then +1 per update
+
+
+def test_slow_critic_counter_round_trips_and_loads_the_older_buffer():
+    critic = make_critic()
+    for _ in range(3):
+        critic.train_step(toy_traj(seed=2))
+    state = critic.state_dict()
+    assert int(state["_extra_state"]) == 3
+    restored = make_critic(seed=1)
+    restored.load_state_dict(state)
+    assert restored.updates == 3
+    # Checkpoints of earlier versions hold the counter as a buffer `updates`.
+    old = {k: v for k, v in state.items() if k != "_extra_state"}
+    old["updates"] = torch.tensor(42)
+    restored.load_state_dict(old)
+    assert restored.updates == 42
 
 
 # --------------------------------------------------------------------------- actor
@@ -150,8 +170,8 @@ def test_slow_critic_copy_schedule():
 
 def make_ac(act_shape=(3,), discrete=True, scales=None, grad="reinforce", config=None, seed=0):
     torch.manual_seed(seed)
-    return ImagActorCritic(config or make_config(), IN, ["deter"], act_shape, discrete,
-                           scales or {"extr": 1.0}, grad)
+    return ImagActorCritic(config or make_config(), in_dim=IN, inputs=["deter"], act_shape=act_shape,
+                           discrete=discrete, scales=scales or {"extr": 1.0}, grad=grad)
 
 
 @pytest.mark.parametrize("act_shape", [(3,), (4, 3)])

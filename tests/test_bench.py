@@ -9,13 +9,14 @@ import pytest
 import torch
 from torch import nn
 
-from director import bench
+from director import bench, cli
 from director import config as cfg
-from director.agent import make_agent
 from director.envs import make_env
 from director.optim import Optimizer
 from director.replay import Replay
-from director.run.driver import ActionSpace, Driver
+from director.run.build import make_agent
+from director.run.driver import Driver
+from director.spaces import ActionSpace
 
 
 @pytest.fixture
@@ -67,24 +68,22 @@ def test_synthetic_batch_respects_vector_bounds_and_continuous_actions():
         bench.synthetic_batch(discrete, act, 1, 2, np.random.default_rng())
 
 
-class TwoNetAgent(nn.Module):
+class TwoNetAgent:
     """Two linear nets with their own optimisers and a matmul outside any network; FLOPs known by hand."""
 
     def __init__(self):
-        super().__init__()
-        self.first = nn.Linear(3, 5, bias=False)
-        self.second = nn.Sequential(nn.Linear(5, 2, bias=False))
-        self.opts = {"first": Optimizer("first", self.first, 1e-3),
-                     "second": Optimizer("second", self.second, 1e-3)}
+        self.nets = nn.ModuleDict({"first": nn.Linear(3, 5, bias=False),
+                                   "second": nn.Sequential(nn.Linear(5, 2, bias=False))})
+        self.opts = {name: Optimizer(name, net, 1e-3) for name, net in self.nets.items()}
 
     def optimizers(self):
         return self.opts
 
-    def train(self, batch):
+    def update(self, batch):
         x = torch.as_tensor(batch["x"])                          # [7, 3], needs no gradient
-        hidden = self.first(x)                                   # fwd 2·7·3·5 = 210
+        hidden = self.nets["first"](x)                           # fwd 2·7·3·5 = 210
         self.opts["first"].step(hidden.square().mean())          # weight grad 210 (no input grad)
-        out = self.second(hidden.detach())                       # fwd 2·7·5·2 = 140
+        out = self.nets["second"](hidden.detach())               # fwd 2·7·5·2 = 140
         self.opts["second"].step(out.square().mean())            # weight grad 140
         return {"extra": x @ torch.ones(3, 4)}                   # 2·7·3·4 = 168, outside networks
 
@@ -105,7 +104,7 @@ def test_flop_count_of_a_debug_train_step_scales_linearly_with_batch(keep_thread
         config = cfg.build(["pinpad", "debug"], overrides)
         env = make_env(config.task)
         act = ActionSpace(env.action_space)
-        agent = make_agent(config, env.observation_space, act)
+        agent = make_agent(config, env.observation_space, act, torch.device("cpu"))
         batch = bench.synthetic_batch(env.observation_space, act, batch_size, 6, np.random.default_rng(0))
         flops = bench.count_train_flops(agent, batch)
         assert flops["total"] > 0
@@ -148,15 +147,10 @@ def test_main_writes_the_figures_as_json(tmp_path, capsys, keep_threads):
     assert "train step" in out and "FLOPs/step" in out and str(path) in out
 
 
-def test_an_agent_that_cannot_be_built_fails_clearly(monkeypatch, capsys, keep_threads):
-    def missing(*args, **kwargs):
-        raise ImportError("No module named 'director.hierarchy'")
-
-    monkeypatch.setattr("director.agent.make_agent", missing)
-    assert bench.main(["--configs", "pinpad", "debug", "--threads", "1"]) == 2
+def test_an_agent_without_networks_fails_clearly(capsys, keep_threads):
+    assert cli.main(["bench", "--configs", "pinpad", "debug", "--agent", "random", "--threads", "1"]) == 2
     err = capsys.readouterr().err
-    assert "'director' agent cannot be built" in err and "director.hierarchy" in err
-    assert "--agent dreamer" in err
+    assert "'random' agent has no networks to benchmark" in err and "--agent dreamer" in err
 
 
 def test_options_are_split_from_config_overrides():

@@ -89,17 +89,18 @@ def debug_config(logdir, **overrides):
     from director import config as cfg
     values = {"agent": "dreamer", "task": "pinpad_three", "device": "cpu", "threads": 1,
               "logdir": str(logdir), "env.length": 20, "train.train_fill": 40, "train.eval_fill": 20,
-              "train.train_every": 10, "train.log_every": 20, "train.eval_every": 40, "train.steps": 80}
+              "train.train_every": 10, "train.log_every": 20, "train.save_every": 40, "train.video_every": 40,
+              "train.steps": 80}
     values.update(overrides)
     return cfg.build(["pinpad", "debug"], values)
 
 
 def build(config, logdir):
     from director.logger import Logger
-    from director.run.train import Settings, build_trainer, make_driver, setup_torch
-    setup_torch(config)
+    from director.run.build import build_trainer, make_driver, setup_torch
+    device = setup_torch(config)
     logger = Logger(logdir, terminal=False, tensorboard=False, videos=False)
-    return build_trainer(config, logdir, Settings.from_config(config), logger, make_driver(config))
+    return build_trainer(config, logdir, logger, make_driver(config), device)
 
 
 def assert_same(a, b, where="state"):
@@ -168,7 +169,7 @@ def test_sigkill_at_a_random_point_after_a_checkpoint_then_resume(tmp_path):
     logdir = tmp_path / "run"
     command = [sys.executable, "-m", "director.cli", "train", "--configs", "pinpad", "debug",
                "--agent", "dreamer", "--task", "pinpad_three", "--env.length", "100", "--device", "cpu",
-               "--threads", "1", "--logdir", str(logdir), "--train.eval_every", "60",
+               "--threads", "1", "--logdir", str(logdir), "--train.save_every", "60", "--train.video_every", "60",
                "--train.log_every", "60"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(tmp_path / "first.log", "w") as out:
@@ -211,7 +212,7 @@ def test_ctrl_c_saves_a_checkpoint_at_the_current_step_and_exits_cleanly(tmp_pat
     logdir = tmp_path / "run"
     command = [sys.executable, "-m", "director.cli", "train", "--configs", "pinpad", "debug",
                "--agent", "random", "--task", "pinpad_three", "--env.length", "20", "--device", "cpu",
-               "--threads", "1", "--logdir", str(logdir), "--train.eval_every", "200"]
+               "--threads", "1", "--logdir", str(logdir), "--train.save_every", "200"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     process = subprocess.Popen(command + ["--steps", "100000000"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
@@ -248,7 +249,7 @@ def test_checkpoint_restores_every_part_of_the_training_state(tmp_path):
     first.run()
     rng = torch.get_rng_state()
     state = first.state_dict()
-    assert first.updates > 1 and first.driver.state is not None
+    assert first.learner.updates > 1 and first.driver.state is not None
 
     second = build(config, logdir)
     assert second.restore()
@@ -266,9 +267,9 @@ def test_checkpoint_restores_every_part_of_the_training_state(tmp_path):
     # slow-critic counters all came back.
     batch = first.replay.sample(config.batch_size)
     torch.set_rng_state(rng)
-    metrics_first = first.agent.train(batch)
+    metrics_first = first.agent.update(batch)
     torch.set_rng_state(rng)
-    metrics_second = second.agent.train(batch)
+    metrics_second = second.agent.update(batch)
     assert_same(metrics_second, metrics_first, "metrics")
     assert_same(second.agent.state_dict(), first.agent.state_dict(), "agent after an update")
     second.driver.close()
@@ -307,7 +308,7 @@ def test_restart_removes_partial_writes_and_a_cut_metrics_line(tmp_path):
 # --------------------------------------------------------------------------- non-finite losses
 
 def test_nonfinite_updates_are_counted_and_divergence_stops_with_a_checkpoint(tmp_path, monkeypatch):
-    from director.run.train import TrainingDiverged
+    from director.run.learner import TrainingDiverged
 
     def poison(trainer, updates):
         sample = trainer.replay.sample
@@ -375,7 +376,7 @@ def unprivileged():
 
 
 def test_read_only_logdir_fails_before_any_work_with_a_clear_message():
-    from director.run.train import RunFailed, train
+    from director.run.build import RunFailed, train
     parent = pathlib.Path(tempfile.mkdtemp())
     try:
         parent.chmod(0o755)
@@ -384,7 +385,7 @@ def test_read_only_logdir_fails_before_any_work_with_a_clear_message():
         logdir.chmod(0o555)
         config = debug_config(logdir, agent="random")
         with unprivileged(), pytest.raises(RunFailed) as failure:
-            train(config, logdir)
+            train(config)
         assert str(failure.value.code) == f"error: the logdir {logdir} is not writable: Permission denied"
         assert list(logdir.iterdir()) == []
     finally:
@@ -410,13 +411,13 @@ def full_disk_after(monkeypatch, allowed: int):
 @pytest.mark.parametrize("allowed, failing", [(0, "eval_replay/"), (2, "metrics.jsonl"), (5, "/replay/"),
                                               (8, "checkpoints/ckpt_")])
 def test_full_disk_fails_cleanly_and_leaves_no_partial_file(tmp_path, monkeypatch, allowed, failing):
-    from director.run.train import RunFailed, train
+    from director.run.build import RunFailed, train
     logdir = tmp_path / "run"
-    config = debug_config(logdir, agent="random", **{"train.steps": 400, "train.eval_every": 60})
+    config = debug_config(logdir, agent="random", **{"train.steps": 400, "train.save_every": 60})
     config.save(logdir / "config.yaml")
     calls = full_disk_after(monkeypatch, allowed)
     with pytest.raises(RunFailed) as failure:
-        train(config, logdir)
+        train(config)
     message = str(failure.value.code)
     assert message.startswith("error: cannot ") and message.endswith(": the disk is full"), message
     assert f"{logdir}/" in message and failing in message and calls["n"] == allowed + 1

@@ -11,9 +11,9 @@ import torch.nn.functional as F
 
 from director import checkpoint
 from director import config as cfg
-from director.agent import make_agent
 from director.envs import make_env
-from director.run.driver import ActionSpace
+from director.run.build import make_agent
+from director.spaces import ActionSpace
 from director.world_model import imagine
 
 IMAGE = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
@@ -35,7 +35,7 @@ def build(seed=0, continuous=False, **overrides):
         env = make_env("pinpad_three")
         obs_space, act_space = env.observation_space, ActionSpace(env.action_space)
         env.close()
-    return make_agent(config, obs_space, act_space)
+    return make_agent(config, obs_space, act_space, torch.device("cpu"))
 
 
 def random_batch(agent, b=2, t=4, seed=0):
@@ -86,7 +86,7 @@ def test_policy_outputs_state_and_reset():
     action = out["action"]
     assert action.shape == (2, 5) and action.dtype == np.float32
     np.testing.assert_array_equal(action.sum(-1), np.ones(2))  # one-hot rows
-    latent, prev_action, carry = state
+    latent, prev_action = state["latent"], state["action"]
     assert latent["deter"].shape == (2, 1024) and latent["stoch"].shape == (2, 8, 8)
     assert torch.equal(prev_action, torch.as_tensor(action))
     # A later step with is_first resets to the learned initial state: same as starting fresh.
@@ -97,13 +97,13 @@ def test_policy_outputs_state_and_reset():
     torch.manual_seed(2)
     fresh, fresh_state = agent.policy(later)
     np.testing.assert_array_equal(reset["action"], fresh["action"])
-    for key in reset_state[0]:
-        assert torch.equal(reset_state[0][key], fresh_state[0][key])
+    for key in reset_state["latent"]:
+        assert torch.equal(reset_state["latent"][key], fresh_state["latent"][key])
     # Without is_first the previous state matters.
     later["is_first"] = np.zeros(2, bool)
     torch.manual_seed(2)
     _, kept_state = agent.policy(later, state)
-    assert not torch.equal(kept_state[0]["deter"], fresh_state[0]["deter"])
+    assert not torch.equal(kept_state["latent"]["deter"], fresh_state["latent"]["deter"])
 
 
 def test_eval_mode_takes_the_policy_mode():
@@ -111,13 +111,13 @@ def test_eval_mode_takes_the_policy_mode():
     obs = first_obs(random_batch(agent))
     torch.manual_seed(0)
     _, state = agent.policy(obs)
-    latent = state[0]
+    latent = state["latent"]
     torch.manual_seed(3)
     out, _ = agent.policy(first_obs(random_batch(agent), 1), state, mode="eval")
     torch.manual_seed(3)
     data = agent.preprocess(first_obs(random_batch(agent), 1))
     with torch.no_grad():
-        post, _ = agent.wm.rssm.obs_step(latent, state[1], agent.wm.encoder(data), data["is_first"])
+        post, _ = agent.wm.rssm.obs_step(latent, state["action"], agent.wm.encoder(data), data["is_first"])
         expected = agent.ac.policy(post).mode()
     np.testing.assert_array_equal(out["action"], expected.numpy())
 
@@ -135,7 +135,10 @@ def test_imagine_bookkeeping():
              "logit": torch.randn(n, 8, 8, generator=gen)}
     is_terminal = torch.tensor([0.0, 1.0, 0.0, 0.0, 1.0, 0.0])
 
-    def policy(state):
+    steps = []
+
+    def policy(state, t):
+        steps.append(t)
         return agent.ac.policy(state).mode(), {"tag": state["deter"][:, :2]}
 
     torch.manual_seed(4)
@@ -143,6 +146,7 @@ def test_imagine_bookkeeping():
         traj = imagine(wm, policy, start, is_terminal, horizon, 0.99)
     assert traj["deter"].shape == (horizon + 1, n, 1024) and traj["action"].shape == (horizon + 1, n, 5)
     assert traj["tag"].shape == (horizon + 1, n, 2)
+    assert steps == list(range(horizon + 1))  # the policy is told the step index
     torch.manual_seed(4)
     with torch.no_grad():
         state = start
@@ -168,7 +172,7 @@ def test_imagination_is_reproducible_under_a_seed():
     def rollout(seed):
         torch.manual_seed(seed)
         with torch.no_grad():
-            return imagine(agent.wm, lambda s: (agent.ac.policy(s).sample(), {}), post, torch.zeros(4), 6, 0.99)
+            return imagine(agent.wm, lambda s, t: (agent.ac.policy(s).sample(), {}), post, torch.zeros(4), 6, 0.99)
 
     a, b, c = rollout(0), rollout(0), rollout(1)
     for key in a:
@@ -184,10 +188,10 @@ def test_train_step_updates_each_optimizer_once():
     agent = build()
     batch = random_batch(agent)
     assert set(agent.optimizers()) == {"wm", "ac", "ac.critics.extr"}
-    before = params(agent)
+    before = params(agent.nets)
     torch.manual_seed(0)
-    metrics = agent.train(batch)
-    after = params(agent)
+    metrics = agent.update(batch)
+    after = params(agent.nets)
     assert agent.wm.opt.steps == agent.ac.opt.steps == agent.ac.critics["extr"].opt.steps == 1
     for prefix in ("wm.encoder", "wm.rssm", "wm.decoder", "wm.heads", "ac.actor", "ac.critics.extr.net"):
         assert any(not torch.equal(before[n], after[n]) for n in before if n.startswith(prefix)), prefix
@@ -215,7 +219,7 @@ def test_behaviour_imagines_from_every_posterior_state_with_head_rewards():
         return original(traj)
 
     agent.ac.update = update
-    agent.train_behavior(post, data)
+    agent.update_behavior(post, data)
     traj = captured
     assert traj["deter"].shape == (16 + 1, 2 * 4, 1024)  # horizon 16 from all B·T posterior states
     assert torch.equal(traj["deter"][0], post["deter"].reshape(8, 1024))
@@ -241,7 +245,7 @@ def test_behaviour_update_leaves_the_world_model_alone(continuous):
     wm_opt = copy.deepcopy(agent.wm.opt.opt.state_dict())
     actor_before = params(agent.ac.actor)
     torch.manual_seed(0)
-    agent.train_behavior(post, data)
+    agent.update_behavior(post, data)
     assert_same_params(wm_before, params(agent.wm))
     assert agent.wm.opt.steps == 1
     assert all(torch.equal(a["exp_avg"], b["exp_avg"])
@@ -257,7 +261,7 @@ def test_backprop_gradient_reaches_the_actor_through_the_dynamics():
     data = agent.preprocess(random_batch(agent))
     post, _ = agent.wm.train_step(data, agent.autocast)
     torch.manual_seed(0)
-    metrics = agent.train_behavior(post, data)
+    metrics = agent.update_behavior(post, data)
     assert metrics["actent_scale_mean"] == 0
     grads = [p.grad for p in agent.ac.actor.parameters()]
     assert all(g is not None for g in grads) and sum(g.abs().sum() for g in grads) > 0
@@ -267,7 +271,7 @@ def test_backprop_gradient_reaches_the_actor_through_the_dynamics():
     original = agent2.wm.rssm.img_step
     agent2.wm.rssm.img_step = lambda prev, action, sample=True: original(prev, action.detach(), sample)
     torch.manual_seed(0)
-    agent2.train_behavior(post2, data)
+    agent2.update_behavior(post2, data)
     assert all(p.grad is None or not p.grad.any() for p in agent2.ac.actor.parameters())
 
 
@@ -286,9 +290,9 @@ def test_bf16_train_step_runs_in_bf16_and_hands_float32_to_the_losses():
 
         agent.ac.update = update
     torch.manual_seed(0)
-    metrics_full = full.train(batch)
+    metrics_full = full.update(batch)
     torch.manual_seed(0)
-    metrics_half = half.train(batch)
+    metrics_half = half.update(batch)
     assert seen["32"] == torch.float32 and seen["bf16"] == torch.bfloat16
     assert seen["32_traj"] == seen["bf16_traj"] == {torch.float32}
     for key in ("model_loss", "actor_loss", "extr_critic_loss", "model_grad_norm"):
@@ -307,7 +311,7 @@ def _trained(seed=0, steps=2):
     batch = random_batch(agent)
     for i in range(steps):
         torch.manual_seed(100 + i)
-        agent.train(batch)
+        agent.update(batch)
     return agent, batch
 
 
@@ -331,11 +335,11 @@ def _check_identical(a, b, batch):
     out_b, _ = b.policy(first_obs(batch, 1), state_b, mode="eval")
     np.testing.assert_array_equal(out_a["action"], out_b["action"])
     torch.manual_seed(7)
-    metrics_a = a.train(batch)
+    metrics_a = a.update(batch)
     torch.manual_seed(7)
-    metrics_b = b.train(batch)
+    metrics_b = b.update(batch)
     assert_same_metrics(metrics_a, metrics_b)
-    assert_same_params(params(a), params(b))
+    assert_same_params(params(a.nets), params(b.nets))
     for name in ("ac.critics.extr.target_net.head.out.weight",):
         assert torch.equal(a.state_dict()["modules"][name], b.state_dict()["modules"][name])
 
@@ -351,12 +355,12 @@ def test_round_trip_needs_the_optimizer_state():
     # The check above is sensitive: restoring the modules without the Adam moments changes the next step.
     a, batch = _trained()
     b = build(seed=1)
-    torch.nn.Module.load_state_dict(b, a.state_dict()["modules"])
+    b.nets.load_state_dict(a.state_dict()["modules"])
     torch.manual_seed(7)
-    a.train(batch)
+    a.update(batch)
     torch.manual_seed(7)
-    b.train(batch)
-    pa, pb = params(a), params(b)
+    b.update(batch)
+    pa, pb = params(a.nets), params(b.nets)
     assert any(not torch.equal(pa[n], pb[n]) for n in pa)
 
 

@@ -1,6 +1,5 @@
 """`director eval`: episodes with mode actions from a saved run, summary.json and videos."""
 
-import importlib.util
 import json
 
 import imageio.v3 as iio
@@ -17,7 +16,7 @@ def train_args(logdir, agent, steps):
     return ["train", "--configs", "pinpad", "debug", "--agent", agent, "--task", "pinpad_three",
             "--logdir", str(logdir), "--device", "cpu", "--threads", "1", "--env.length", "20",
             "--train.train_fill", "40", "--train.eval_fill", "0", "--train.train_every", "10",
-            "--train.eval_every", "20", "--train.log_every", "1000", "--steps", str(steps)]
+            "--train.save_every", "20", "--train.log_every", "1000", "--steps", str(steps)]
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +91,6 @@ def test_dreamer_eval_with_an_older_checkpoint_another_task_and_video(dreamer_ru
     assert frames.shape == (21, 64, 64, 3)  # reset + 20 steps, env frame only (Dreamer has no goal)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("director.hierarchy") is None,
-                    reason="the Director agent (director/hierarchy.py) is not there yet")
 def test_director_eval_video_shows_the_goal_next_to_the_frame(tmp_path):
     logdir = tmp_path / "run"
     assert cli.main(train_args(logdir, "director", 44)) == 0  # prefill and the first update

@@ -6,11 +6,12 @@ import torch
 
 from director import config as cfg
 from director import goal_rewards as gr
-from director.agent import make_agent
 from director.envs import make_env
 from director.goal_autoencoder import GoalAutoencoder
-from director.hierarchy import abstract_traj, code_usage, split_traj
-from director.run.driver import ActionSpace
+from director.hierarchy import skill_usage
+from director.run.build import make_agent
+from director.spaces import ActionSpace
+from director.trajectory import abstract_traj, split_traj
 
 H, N, K = 16, 3, 8
 
@@ -162,17 +163,17 @@ def test_kl_to_uniform_prior():
     assert ae.kl(ae.prior((3,))).tolist() == pytest.approx([0.0] * 3, abs=1e-6)
 
 
-def test_code_usage_entropy():
+def test_skill_usage_entropy():
     codes = torch.eye(8)[torch.arange(8)][:, None].repeat(1, 8, 1)  # each latent uses all 8 classes once
-    assert code_usage(codes).item() == pytest.approx(math.log(8), rel=1e-5)
+    assert skill_usage(codes).item() == pytest.approx(math.log(8), rel=1e-5)
     same = torch.eye(8)[torch.zeros(8, dtype=torch.long)][:, None].repeat(1, 8, 1)
-    assert code_usage(same).item() == pytest.approx(0.0, abs=1e-6)
+    assert skill_usage(same).item() == pytest.approx(0.0, abs=1e-6)
 
 
 def make_director(**overrides):
     config = debug_config(**overrides)
     env = make_env(config.task)
-    agent = make_agent(config, env.observation_space, ActionSpace(env.action_space))
+    agent = make_agent(config, env.observation_space, ActionSpace(env.action_space), torch.device("cpu"))
     return agent, env
 
 
@@ -211,8 +212,8 @@ def test_goals_switch_every_k_steps_per_env():
     for t in range(12):
         first = [t == 0, t == 2]
         out, state = agent.policy(obs_at(batch, t, first), state)
-        goals.append(state[2]["goal"].clone())
-        steps = state[2]["step"]
+        goals.append(state["carry"]["goal"].clone())
+        steps = state["carry"]["step"]
         assert steps.tolist() == [t + 1, (t - 2 + 1) if t >= 2 else t + 1]
     changed = [[not torch.equal(goals[t][i], goals[t - 1][i]) for i in range(2)] for t in range(1, 12)]
     env0 = [t for t in range(1, 12) if changed[t - 1][0]]
@@ -228,7 +229,7 @@ def test_reference_clock_is_not_reset_at_episode_start():
     state = None
     for t in range(6):
         _, state = agent.policy(obs_at(batch, t, [t == 0, t in (0, 2)]), state)
-    assert state[2]["step"].tolist() == [6, 6]  # one global clock
+    assert state["carry"]["step"].tolist() == [6, 6]  # one global clock
 
 
 def touched_modules(loss, modules: dict) -> set:
@@ -248,8 +249,7 @@ def test_no_gradient_crosses_the_levels():
     data = agent.preprocess(pinpad_batch())
     post, _ = agent.wm.train_step(data, agent.autocast)
     start = {k: v.reshape(-1, *v.shape[2:]) for k, v in post.items()}
-    traj = agent.imagine_carry(start, data["is_terminal"].reshape(-1))
-    traj.update(agent._rewards(traj))
+    traj = agent.imagine(start, data["is_terminal"].reshape(-1))
     wtraj = split_traj(traj, agent.imag_k, agent.discount)
     wtraj["delta"] = wtraj["goal"] - wtraj["deter"]
     # The worker's actor loss reaches only the worker's actor.
@@ -272,7 +272,7 @@ def test_train_step_leaves_world_model_to_its_own_loss():
     before = [p.detach().clone() for p in agent.wm.parameters()]
     post, _ = agent.wm.train_step(data, agent.autocast)
     after_wm = [p.detach().clone() for p in agent.wm.parameters()]
-    agent.train_behavior(post, data)
+    agent.update_behavior(post, data)
     assert all(torch.equal(a, b) for a, b in zip(after_wm, agent.wm.parameters()))
     assert any(not torch.equal(a, b) for a, b in zip(before, after_wm))
 
@@ -284,8 +284,8 @@ def test_ablation_presets_train(preset):
     torch.manual_seed(0)
     config = cfg.build(["pinpad", "debug", preset], {"agent": "director", "task": "pinpad_three"})
     env = make_env(config.task)
-    agent = make_agent(config, env.observation_space, ActionSpace(env.action_space))
-    metrics = agent.train(pinpad_batch())
+    agent = make_agent(config, env.observation_space, ActionSpace(env.action_space), torch.device("cpu"))
+    metrics = agent.update(pinpad_batch())
     assert np.isfinite(float(metrics["model_loss_mean"]))
     assert np.isfinite(float(metrics["worker_actor_loss"]))
     assert np.isfinite(float(metrics["manager_actor_loss"]))
@@ -295,7 +295,7 @@ def test_ablation_presets_train(preset):
     assert manager_critics == {k for k in ("extr", "expl", "goal") if config.manager_rews[k]}
     if preset == "no_goal_ae":
         out, state = agent.policy(obs_at(pinpad_batch(b=2), 0, [True, True]))
-        assert state[2]["goal"].shape == (2, config.rssm.deter)
+        assert state["carry"]["goal"].shape == (2, config.rssm.deter)
 
 
 def test_report_has_goal_videos():

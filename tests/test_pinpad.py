@@ -301,8 +301,8 @@ def test_gymnasium_api_checker_passes():
     assert env.action_space.n == 5
 
 
-def test_make_accepts_config_options_and_rejects_bad_size_or_repeat():
-    env = make("pinpad_five", size=[64, 64], repeat=1, seed=3, length=0, gray=False, camera=-1)
+def test_make_takes_size_and_repeat_and_rejects_bad_values():
+    env = make("pinpad_five", size=[64, 64], repeat=1)
     assert isinstance(env, PinPad) and env.layout == "five" and env.target == (1, 2, 3, 4, 5)
     assert make("pinpad_three", size=(64, 64)).layout == "three"
     for size in [(32, 32), [64, 48], 64, "64x64"]:
@@ -320,3 +320,7 @@ def test_registry_builds_pinpad_with_a_time_limit():
     assert [env.step(NOOP)[3] for _ in range(7)] == [False] * 6 + [True]
     with pytest.raises(EnvError, match="repeat"):
         make_env("pinpad_six", repeat=4)
+    # An option Pin Pad does not take fails and names the ones it takes.
+    with pytest.raises(EnvError, match="task 'pinpad_six' takes no env option camera, gray; it takes: size, repeat, "
+                                       "length"):
+        make_env("pinpad_six", gray=True, camera=1)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from director import cli
-from director.run.train import EpisodeStats, Every
+from director.run.control import Every
+from director.run.episodes import EpisodeStats
 
 
 def test_every_fires_first_then_each_period_without_drift():
@@ -66,7 +67,7 @@ def test_random_agent_run_writes_metrics_and_replay_and_resumes(tmp_path, capsys
     logdir = tmp_path / "run"
     args = ["train", "--configs", "pinpad", "debug", "--agent", "random", "--task", "pinpad_three",
             "--logdir", str(logdir), "--env.length", "30", "--train.log_every", "50",
-            "--train.eval_every", "100", "--device", "cpu", "--threads", "1"]
+            "--train.save_every", "100", "--train.video_every", "100", "--device", "cpu", "--threads", "1"]
     assert cli.main(args + ["--steps", "300"]) == 0
     first = _records(logdir)
     steps = [r["step"] for r in first]

@@ -16,23 +16,16 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import importlib.util
+import inspect
 import re
 from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 
+from director.envs.errors import EnvError
 
-class EnvError(ValueError):
-    """An unknown task, a bad option, or a missing optional dependency."""
-
-
-# Options that the config's `env` block passes on to the suites; each suite
-# reads the ones it understands.
-ENV_OPTIONS = frozenset({
-    "size", "repeat", "gray", "camera", "length", "discretize", "lives",
-    "sticky", "episodic", "again", "termination", "weaker", "seed", "mode",
-})
+REGISTRY_OPTIONS = ("length",)  # options `make_env` applies itself, for every suite
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +37,7 @@ class Suite:
     extra: str | None = None         # pip extra that installs the dependencies
     modules: tuple[str, ...] = ()    # modules that must be importable
     system: str = ""                 # system packages it needs, for the hint
+    episode_metrics: str = ""        # "module:Class" of metrics over its finished episodes (Crafter's score)
 
     def missing(self) -> list[str]:
         return [m for m in self.modules if importlib.util.find_spec(m) is None]
@@ -67,25 +61,45 @@ def find_suite(name: str) -> Suite:
     raise EnvError(f"unknown task '{name}'; known: {', '.join(known_tasks())}")
 
 
+def _factory(suite: Suite) -> Callable[..., gym.Env]:
+    module_name, function = suite.factory.split(":")
+    return getattr(importlib.import_module(module_name), function)
+
+
+def maker_options(name: str) -> list[str]:
+    """The env options the task `name` takes: its maker's keyword parameters, and `length`."""
+    parameters = inspect.signature(_factory(find_suite(name))).parameters.values()
+    keywords = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return [p.name for p in parameters if p.kind in keywords and p.name != "task"] + list(REGISTRY_OPTIONS)
+
+
 def make_env(name: str, **options: Any) -> gym.Env:
-    """Builds the task `name` with the given env options (see ENV_OPTIONS)."""
-    unknown = sorted(set(options) - ENV_OPTIONS)
-    if unknown:
-        raise EnvError(f"unknown env option(s) {unknown}; accepted: {sorted(ENV_OPTIONS)}")
+    """Builds the task `name` with the given env options; an option its maker does not take fails."""
     suite = find_suite(name)
+    takes = maker_options(name)
+    unknown = sorted(set(options) - set(takes))
+    if unknown:
+        raise EnvError(f"task '{name}' takes no env option {', '.join(unknown)}; it takes: {', '.join(takes)}")
     missing = suite.missing()
     if missing:
         hint = f" and the system packages: {suite.system}" if suite.system else ""
         raise EnvError(
             f"task '{name}' needs {', '.join(missing)}: install the '{suite.extra}' extra "
             f"with `pip install 'director-rl[{suite.extra}]'`{hint}")
-    module_name, function = suite.factory.split(":")
-    factory: Callable[..., gym.Env] = getattr(importlib.import_module(module_name), function)
-    env = factory(name, **options)
+    env = _factory(suite)(name, **{k: v for k, v in options.items() if k not in REGISTRY_OPTIONS})
     length = options.get("length", 0)
     if length:
         env = gym.wrappers.TimeLimit(env, max_episode_steps=int(length))
     return env
+
+
+def episode_metrics(name: str) -> list:
+    """Fresh episode metrics of the task `name`'s suite: callables on a finished episode's logs."""
+    suite = find_suite(name)
+    if not suite.episode_metrics:
+        return []
+    module_name, cls = suite.episode_metrics.split(":")
+    return [getattr(importlib.import_module(module_name), cls)()]
 
 
 register(Suite(
@@ -123,6 +137,7 @@ register(Suite(
     tasks=("crafter_reward", "crafter_noreward"),
     extra="crafter",
     modules=("crafter", "numba"),
+    episode_metrics="director.envs.crafter:CrafterScore",
 ))
 
 register(Suite(

@@ -15,7 +15,7 @@ import re
 import gymnasium as gym
 import numpy as np
 
-from director.envs import EnvError
+from director.envs.errors import EnvError
 from director.envs.wrappers import image_space, resize_image
 
 # The 55 games of the paper's Atari benchmark (appendix K), as ale-py ROM ids.
@@ -113,7 +113,7 @@ class Atari(gym.Env):
 
 
 def make(task: str, size=(64, 64), repeat: int = 4, gray: bool = True, sticky: bool = True,
-         lives: bool = False, seed: int | None = None, **_ignored) -> gym.Env:
+         lives: bool = False, seed: int | None = None) -> gym.Env:
     """`atari_<game>` for one of the 55 games of GAMES."""
     match = re.fullmatch(PATTERN, task)
     if not match:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from director.envs import EnvError
+from director.envs.errors import EnvError
 from director.envs.wrappers import image_space
 
 TASKS = ("crafter_reward", "crafter_noreward")
@@ -38,6 +38,34 @@ def crafter_score(success_rates: dict[str, float]) -> float:
     if np.any((rates < 0) | (rates > 1)):
         raise ValueError(f"success rates must lie in [0, 1], got {success_rates}")
     return float(np.exp(np.mean(np.log1p(100.0 * rates))) - 1.0)
+
+
+class CrafterScore:
+    """The task's episode metric: `episode/crafter_score` over every episode finished so far.
+
+    Called with a finished episode's log values {name: values [T]}; an achievement counts as
+    unlocked in the episode when its `achievement_<name>` value was ever above 0.
+    """
+
+    def __init__(self):
+        self.achievements: dict[str, int] = {}  # episodes in which each achievement was unlocked
+        self.episodes = 0
+
+    def __call__(self, logs: dict[str, np.ndarray]) -> dict[str, float]:
+        achieved = {name: bool(values.max() > 0) for name, values in logs.items() if name.startswith("achievement_")}
+        if not achieved:
+            return {}
+        self.episodes += 1
+        for name, success in achieved.items():
+            self.achievements[name] = self.achievements.get(name, 0) + int(success)
+        return {"episode/crafter_score": crafter_score({k: v / self.episodes for k, v in self.achievements.items()})}
+
+    def state_dict(self) -> dict:
+        return {"achievements": dict(self.achievements), "episodes_with_achievements": self.episodes}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.achievements = dict(state.get("achievements", {}))
+        self.episodes = int(state.get("episodes_with_achievements", 0))
 
 
 class Crafter(gym.Env):
@@ -77,7 +105,7 @@ class Crafter(gym.Env):
         return self._image
 
 
-def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None, **_ignored) -> gym.Env:
+def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None) -> gym.Env:
     """`crafter_reward` or `crafter_noreward` (the task reward is then only logged)."""
     if task not in TASKS:
         raise EnvError(f"unknown Crafter task '{task}'; known: {', '.join(TASKS)}")

@@ -18,7 +18,7 @@ from collections.abc import Callable
 
 import gymnasium as gym
 
-from director.envs import EnvError
+from director.envs.errors import EnvError
 from director.envs.wrappers import DmEnvAdapter, NormalizeAction
 
 # dm_control.suite.ALL_TASKS (dm_control 1.0.x), as (domain, task).
@@ -147,8 +147,7 @@ class DMC(DmEnvAdapter):
         super().__init__(env, render, size, env.task.random, repeat=repeat)
 
 
-def make(task: str, size=(64, 64), camera: int = -1, repeat: int = 1, seed: int | None = None,
-         **_ignored) -> gym.Env:
+def make(task: str, size=(64, 64), camera: int = -1, repeat: int = 1, seed: int | None = None) -> gym.Env:
     """`dmc_<domain>_<task>[_<f>hz]` with actions in [-1, 1]."""
     domain, name, frequency = parse_task(task)
     return NormalizeAction(DMC(domain, name, size, camera, repeat, seed, frequency))

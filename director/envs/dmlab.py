@@ -19,7 +19,7 @@ import importlib
 import gymnasium as gym
 import numpy as np
 
-from director.envs import EnvError
+from director.envs.errors import EnvError
 from director.envs.wrappers import image_space
 
 DMLAB30 = (
@@ -123,7 +123,7 @@ class DMLab(gym.Env):
 
 
 def make(task: str, size=(64, 64), repeat: int = 4, episodic: bool = True, seed: int | None = None,
-         mode: str = "train", **_ignored) -> gym.Env:
+         mode: str = "train") -> gym.Env:
     """`dmlab_<level>`; fails with build instructions when deepmind_lab is not importable."""
     try:
         lab_module = importlib.import_module("deepmind_lab")

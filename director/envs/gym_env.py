@@ -12,7 +12,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from director.envs import EnvError
+from director.envs.errors import EnvError
 from director.envs.wrappers import ActionRepeat, DictObservation, NormalizeAction, SeedFirstReset
 
 TASKS = ("gym:CartPole-v1",)  # an example: any registered id works
@@ -47,7 +47,7 @@ def adapt(env: gym.Env, size=(64, 64), repeat: int = 1) -> gym.Env:
     return env
 
 
-def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None, **_ignored) -> gym.Env:
+def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None) -> gym.Env:
     """`gym:<id>` for an id in Gymnasium's registry (ALE ids work when ale-py is installed)."""
     env_id = task[len("gym:"):]
     if env_id.startswith("ALE/"):

@@ -29,8 +29,8 @@ import re
 import gymnasium as gym
 import numpy as np
 
-from director.envs import EnvError
 from director.envs.dmc import CameraRenderer, configure_headless_gl, fast_render_settings
+from director.envs.errors import EnvError
 from director.envs.loconav_maps import MAPS, WALL_COLORS
 from director.envs.wrappers import DmEnvAdapter, NormalizeAction
 
@@ -295,7 +295,7 @@ class LocoNav(DmEnvAdapter):
 
 
 def make(task: str, size=(64, 64), camera: int = -1, repeat: int = 1, seed: int | None = None,
-         again: bool = False, termination: bool = False, weaker: float = 1.0, **_ignored) -> gym.Env:
+         again: bool = False, termination: bool = False, weaker: float = 1.0) -> gym.Env:
     """`loconav_<walker>_<maze>[_<f>hz]` with actions in [-1, 1]."""
     walker, arena, hz = parse_task(task)
     return NormalizeAction(LocoNav(walker, arena, size, camera, repeat, seed, hz, again, termination, weaker))

@@ -20,7 +20,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from director.envs import EnvError
+from director.envs.errors import EnvError
 
 # One pad is a tuple of inclusive cell boxes (x_first, x_last, y_first, y_last);
 # a layout lists its pads in label order 1..n. Spec §7.1, layout table.
@@ -214,26 +214,22 @@ class PinPad(gym.Env):
         return {"image": self.render()}, reward, False, self.steps >= self.length, {}
 
 
-def make(task: str, **options: Any) -> PinPad:
-    """Builds `pinpad_<layout>` from the config's env options (spec §7.1).
+def make(task: str, size=(64, 64), repeat: int = 1) -> PinPad:
+    """Builds `pinpad_<layout>` (spec §7.1).
 
-    Pin Pad only renders 64 x 64 frames and has no action repeat, so `size`
-    must be (64, 64) and `repeat` 1 when given; other options are ignored
-    (`length` is applied by the registry's TimeLimit, seeding goes through
-    `reset(seed=...)`).
+    Pin Pad only renders 64 x 64 frames and has no action repeat, so `size` must be
+    (64, 64) and `repeat` 1 (`length` is applied by the registry's TimeLimit, seeding
+    goes through `reset(seed=...)`).
     """
     prefix, _, layout = task.partition("_")
     if prefix != "pinpad" or layout not in LAYOUTS:
         raise EnvError(f"unknown Pin Pad task '{task}'; known: {', '.join('pinpad_' + k for k in LAYOUTS)}")
-    size = options.get("size")
-    if size is not None:
-        try:
-            ok = tuple(int(s) for s in size) == (64, 64)
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise EnvError(f"Pin Pad renders 64x64 images only; got env.size={size!r}, accepted: [64, 64]")
-    repeat = options.get("repeat")
-    if repeat is not None and repeat != 1:
+    try:
+        ok = tuple(int(s) for s in size) == (64, 64)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise EnvError(f"Pin Pad renders 64x64 images only; got env.size={size!r}, accepted: [64, 64]")
+    if repeat != 1:
         raise EnvError(f"Pin Pad needs env.repeat=1; got env.repeat={repeat!r}")
     return PinPad(layout)

@@ -19,7 +19,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from director.envs import EnvError
+from director.envs.errors import EnvError
 
 
 def image_space(size: tuple[int, int], channels: int) -> gym.spaces.Box:

@@ -12,7 +12,7 @@ samples its goals, as in the reference, unless `--greedy-manager`
 
 Writes `X/eval/summary.json` (returns, lengths, mean, std, checkpoint, step)
 and with `--video` one MP4 per episode, `X/eval/episode_<i>.mp4`: the env
-frame, and the decoded goal next to it when the policy outputs `log_goal`.
+frame, with the images the policy shows next to it (Director: the decoded goal).
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ import torch
 
 from director import checkpoint as ckpt
 from director import config as cfg
-from director.run.train import frame_with_goal, make_driver, resolve_device
+from director.run.build import make_agent, make_driver, resolve_device
+from director.run.episodes import policy_images, side_by_side
 
 
 class EpisodeCollector:
@@ -36,8 +37,8 @@ class EpisodeCollector:
 
     Env i contributes its first `quotas[i]` episodes that start after collection began, so
     short episodes are not over-represented when envs run in parallel. `add(obs, outputs)` takes
-    the policy's inputs `obs` ([N, ...], with reward, is_first, is_last) and outputs (`log_goal`
-    [N, H, W, C] in [0, 1] when present).
+    the policy's inputs `obs` ([N, ...], with reward, is_first, is_last) and outputs (with `video_key`,
+    its `log_<name>` images [N, H, W, C] in [0, 1] go next to the frames).
     """
 
     def __init__(self, quotas: list[int], video_key: str | None = None):
@@ -60,14 +61,14 @@ class EpisodeCollector:
             episode["rewards"].append(float(obs["reward"][i]))
             if self.video_key is not None:
                 frame = obs[self.video_key][i]
-                if "log_goal" in outputs:
-                    frame = frame_with_goal(frame, outputs["log_goal"][i])
+                for image in policy_images(outputs).values():
+                    frame = side_by_side(frame, image[i])
                 episode["frames"].append(frame)
             if obs["is_last"][i]:
                 del self.current[i]
                 self.quotas[i] -= 1
                 rewards = np.asarray(episode["rewards"])
-                # Same definitions as the training episode metrics (spec §6).
+                # Same definitions as the training episode metrics (director/run/episodes.py).
                 self.episodes.append({"return": float(rewards.sum()), "length": len(rewards) - 1,
                                       "frames": episode["frames"]})
 
@@ -96,12 +97,11 @@ def load_run(logdir: pathlib.Path, checkpoint: pathlib.Path | None, device: torc
     return config, state, checkpoint
 
 
-def build_agent(config: cfg.Config, state: dict[str, Any], amount: int):
+def build_agent(config: cfg.Config, state: dict[str, Any], amount: int, device: torch.device):
     """(agent with the checkpoint's weights, driver of `amount` in-process envs) for `config`."""
-    from director.agent import make_agent
     driver = make_driver(config.update({"env.parallel": "none"}), amount=amount)
     try:
-        agent = make_agent(config, driver.obs_space, driver.act_space)
+        agent = make_agent(config, driver.obs_space, driver.act_space, device)
         ckpt.load_into(agent, state["agent"], "agent")
     except BaseException:
         driver.close()
@@ -114,7 +114,7 @@ def run_episodes(agent, driver, episodes: int, video_key: str | None) -> list[di
     collector = EpisodeCollector(split_quota(episodes, len(driver)), video_key)
 
     def act(obs, state):
-        outputs, state = agent.policy(obs, state, "eval")
+        outputs, state = agent.policy(obs, state, "eval", video=video_key is not None)
         collector.add(obs, outputs)
         return outputs["action"], state
 
@@ -160,7 +160,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         overrides["greedy_manager"] = True
     config = config.update(overrides, source="director eval")
     torch.manual_seed(seed)
-    agent, driver = build_agent(config, state, amount=min(args.episodes, config.env.amount))
+    agent, driver = build_agent(config, state, amount=min(args.episodes, config.env.amount), device=device)
     try:
         keys = [k for k in config.train.log_keys_video if k in driver.obs_space.spaces]
         key = keys[0] if args.video and keys else None

@@ -1,0 +1,144 @@
+"""Builds the parts of a run from a config: torch, the envs' driver, the replays, the agents, the trainer.
+
+`train(config)` builds a run in `config.logdir` and runs it; `director eval` and `director bench`
+use the factories below to build their envs and agents the same way.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+from typing import Any
+
+import torch
+
+from director import checkpoint as ckpt
+from director import config as cfg
+from director.agent import Agent, RandomAgent
+from director.envs import episode_metrics, make_env, maker_options
+from director.logger import Logger
+from director.replay import Replay
+from director.run.control import Settings
+from director.run.driver import Driver
+from director.run.episodes import EpisodeStats
+from director.run.learner import TrainingDiverged
+from director.run.train import Trainer
+from director.spaces import ActionSpace
+
+DRIVER_OPTIONS = ("amount", "parallel", "restart", "timeout")  # env keys for the driver, not the envs
+
+
+class RunFailed(SystemExit):
+    """A run stopped for a reason the user has to act on (diverged, disk full, bad checkpoint).
+
+    A SystemExit whose code is the message: `director train` prints it to stderr and
+    exits with status 1, without a traceback. The original error is its `__cause__`.
+    """
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when available, else cpu; a CUDA request without CUDA fails."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device '{name}' requested but CUDA is not available")
+    return torch.device(name)
+
+
+def setup_torch(config) -> torch.device:
+    """Seeds torch, sets its threads, and resolves `config.device`."""
+    torch.manual_seed(config.seed)
+    threads = config.threads or (1 if config.env.parallel == "process" else 0)
+    if threads:
+        torch.set_num_threads(threads)
+    return resolve_device(config.device)
+
+
+def env_options(config) -> dict[str, Any]:
+    """The `env` values for the task's maker: the options it takes, and any other that was changed.
+
+    A changed option that the maker does not take makes `make_env` fail with the ones it takes.
+    """
+    defaults = cfg.defaults().env
+    takes = maker_options(config.task)
+    return {key: value for key, value in config.env.to_dict().items()
+            if key not in DRIVER_OPTIONS and (key in takes or value != defaults[key])}
+
+
+def make_driver(config, amount: int | None = None) -> Driver:
+    make = functools.partial(make_env, config.task, **env_options(config))
+    return Driver([make] * (amount or config.env.amount), parallel=config.env.parallel == "process",
+                  restart=config.env.restart, timeout=config.env.timeout, seed=config.seed)
+
+
+def make_agent(config, obs_space, act_space: ActionSpace, device: torch.device) -> Agent:
+    """Builds the agent named by `config.agent` on `device`.
+
+    A config value the networks cannot be built from (an unknown name, a shape that does not fit the
+    observations) raises ConfigError with the builder's message, which the CLI prints without a traceback.
+    """
+    from director.dreamer import Dreamer
+    from director.hierarchy import Director
+    agents = {"director": Director, "dreamer": Dreamer}
+    if config.agent == "random":
+        return RandomAgent(act_space, config.seed)
+    if config.agent not in agents:
+        raise cfg.ConfigError(f"unknown agent '{config.agent}'; known: {', '.join(cfg.AGENTS)}")
+    try:
+        return agents[config.agent](config, obs_space, act_space, device)
+    except cfg.ConfigError:
+        raise
+    except (ValueError, KeyError) as error:
+        message = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+        raise cfg.ConfigError(f"cannot build the {config.agent} agent from this config: {message}") from error
+
+
+def settings(config) -> Settings:
+    t = config.train
+    return Settings(steps=t.steps, train_every=t.train_every, train_steps=t.train_steps, train_fill=t.train_fill,
+                    eval_fill=t.eval_fill, pretrain=t.pretrain, log_every=t.log_every, save_every=t.save_every,
+                    video_every=t.video_every, report_every=t.report_every, batch_size=config.batch_size,
+                    max_nonfinite=t.max_nonfinite, log_keys_video=tuple(t.log_keys_video))
+
+
+def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, device: torch.device) -> Trainer:
+    """The replays (reloaded from `logdir`), agents and checkpoint folder around a built driver."""
+    replay = Replay(logdir / "replay", config.replay.size, config.replay.chunk, seed=config.seed,
+                    prio_starts=config.replay.prio_starts, prio_ends=config.replay.prio_ends)
+    replay.load()
+    eval_replay = None
+    if config.train.eval_fill > 0:
+        eval_replay = Replay(logdir / "eval_replay", max(config.train.eval_fill * 10, 100000),
+                             config.replay.chunk, seed=config.seed + 1)
+        eval_replay.load()
+    t = config.train
+    episodes = EpisodeStats(t.log_keys_sum, t.log_keys_mean, t.log_keys_max, episode_metrics(config.task))
+    return Trainer(make_agent(config, driver.obs_space, driver.act_space, device),
+                   RandomAgent(driver.act_space, config.seed), replay, driver, logger,
+                   ckpt.CheckpointDir(logdir / "checkpoints", t.keep_checkpoints), settings(config), episodes,
+                   eval_replay=eval_replay, device=device, config=config.to_dict())
+
+
+def train(config) -> None:
+    """Trains (or resumes) the run in `config.logdir`.
+
+    Raises RunFailed (message, exit status 1, no traceback) when training diverged,
+    the logdir cannot be written (full disk, permissions) or a checkpoint does not fit.
+    """
+    logdir = pathlib.Path(config.logdir)
+    try:
+        device = setup_torch(config)
+        logger = Logger(logdir, total_steps=config.train.steps)
+        try:
+            removed = ckpt.remove_partial_writes(logdir)
+            if removed:
+                print(f"[train] removed {len(removed)} partial file(s) that an interrupted write left behind")
+            driver = make_driver(config)
+            try:
+                build_trainer(config, logdir, logger, driver, device).run()
+            finally:
+                driver.close()
+        finally:
+            logger.close()
+    except (TrainingDiverged, ckpt.StorageError, ckpt.CheckpointError) as error:
+        raise RunFailed(f"error: {error}") from error

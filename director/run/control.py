@@ -1,0 +1,115 @@
+"""When the training loop acts: its settings, periodic triggers (`Every`) and stop requests (`StopSignals`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import signal
+import threading
+from collections.abc import Callable
+from typing import Any
+
+
+@dataclasses.dataclass
+class Settings:
+    """The numbers the training loop runs by (director/run/build.py reads them from the config)."""
+
+    steps: int
+    train_every: int = 16
+    train_steps: int = 1
+    train_fill: int = 10000
+    eval_fill: int = 0
+    pretrain: int = 1
+    log_every: int = 10000
+    save_every: int = 30000
+    video_every: int = 30000
+    report_every: int = 0  # 0: with every log (the reference)
+    batch_size: int = 16
+    max_nonfinite: int = 10
+    log_keys_video: tuple[str, ...] = ("image",)
+
+
+class Every:
+    """Fires at the first call, then whenever step >= last + every, advancing `last` by whole periods."""
+
+    def __init__(self, every: int):
+        self.every = every
+        self.last: int | None = None
+
+    def __call__(self, step: int) -> bool:
+        if self.every <= 0:
+            return False
+        if self.last is None:
+            self.last = step
+            return True
+        if step >= self.last + self.every:
+            self.last += self.every * ((step - self.last) // self.every)
+            return True
+        return False
+
+
+class Clocks:
+    """Named `Every` triggers; their state is each one's `last` step."""
+
+    def __init__(self, **periods: int):
+        self.clocks = {name: Every(every) for name, every in periods.items()}
+
+    def __getitem__(self, name: str) -> Every:
+        return self.clocks[name]
+
+    def state_dict(self) -> dict[str, int | None]:
+        return {name: clock.last for name, clock in self.clocks.items()}
+
+    def load_state_dict(self, state: dict[str, int | None]) -> None:
+        for name, last in state.items():
+            self.clocks[name.removeprefix("should_")].last = last  # earlier versions: `should_train`, ...
+
+
+class Interrupted(KeyboardInterrupt):
+    """Training stopped on SIGINT or SIGTERM after a whole step (with a checkpoint once training began)."""
+
+
+class StopSignals:
+    """Within `with`, the first SIGINT/SIGTERM only sets `signal`; the loop stops at the next whole step.
+
+    A second SIGINT interrupts at once. Handlers are installed only in the main thread.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+        self._previous = {}
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signal).name if self.signal is not None else ""
+
+    def raise_if_asked(self, step: int, save: Callable[[], pathlib.Path] | None) -> None:
+        """After a signal: saves (with `save`, once training began), says what happened, raises Interrupted."""
+        if self.signal is None:
+            return
+        if save is not None:
+            message = f"stopped by {self.name} at step {step:,}; saved {save()}; the same command continues"
+        else:  # a checkpoint now would make the resumed run skip the rest of the prefill
+            message = (f"stopped by {self.name} at step {step:,} while prefilling, before the first "
+                       f"checkpoint; the same command starts again")
+        print(f"[train] {message}", flush=True)
+        raise Interrupted(message)
+
+    def _handle(self, number: int, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = number
+        print(f"\n[train] {signal.Signals(number).name}: stopping after this step (Ctrl-C again: at once)",
+              flush=True)

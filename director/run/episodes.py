@@ -1,0 +1,119 @@
+"""What the training loop records about the episodes the envs play: statistics and videos.
+
+`EpisodeStats` turns each finished episode into `episode/*` and `logs/*` metrics, plus whatever
+the task's episode metrics add (Crafter: its score over all episodes so far, see
+`director.envs.episode_metrics`). `VideoRecorder` keeps env 0's frames of one episode when a video
+is due, with the images the policy shows (`log_<name>` outputs, e.g. Director's decoded goal)
+next to them.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import defaultdict
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+
+class EpisodeStats:
+    """Per-env episode accumulators -> metrics of each finished episode.
+
+    `episode/length` (steps − 1), `episode/score` (summed reward), `episode/reward_rate` (the
+    fraction of steps whose reward is at least min + 0.1), and `logs/<sum|mean|max>_<name>` for
+    the `log_<name>` values whose key matches the sum/mean/max pattern (skipped while all zero).
+    `task_metrics` are callables `(logs: {name: values [T]}) -> metrics` with a state of their own.
+    """
+
+    def __init__(self, sum_keys: str, mean_keys: str, max_keys: str, task_metrics: Iterable = ()):
+        self.patterns = {"sum": re.compile(sum_keys), "mean": re.compile(mean_keys),
+                         "max": re.compile(max_keys)}
+        self.task_metrics = list(task_metrics)
+        self.current: dict[int, dict[str, list]] = {}
+
+    def add(self, transition: dict, worker: int) -> dict[str, float] | None:
+        """Adds env `worker`'s transition; returns the episode's metrics when it was the last one."""
+        if transition["is_first"] or worker not in self.current:
+            self.current[worker] = defaultdict(list)
+        episode = self.current[worker]
+        episode["reward"].append(float(transition["reward"]))
+        for key, value in transition.items():
+            if key.startswith("log_"):
+                episode[key].append(float(value))
+        if not transition["is_last"]:
+            return None
+        return self._finish(self.current.pop(worker))
+
+    def _finish(self, episode: dict[str, list]) -> dict[str, float]:
+        rewards = np.asarray(episode["reward"])
+        metrics = {"episode/length": float(len(rewards) - 1),
+                   "episode/score": float(rewards.sum()),
+                   "episode/reward_rate": float((rewards >= rewards.min() + 0.1).mean())}
+        logs = {key[len("log_"):]: np.asarray(values) for key, values in episode.items() if key.startswith("log_")}
+        for name, values in logs.items():
+            for kind, pattern in self.patterns.items():
+                if pattern.search(f"log_{name}") and values.any():
+                    metrics[f"logs/{kind}_{name}"] = float(getattr(values, kind)())
+        for task_metric in self.task_metrics:
+            metrics.update(task_metric(logs))
+        return metrics
+
+    def state_dict(self) -> dict[str, Any]:
+        """The task metrics' state (the unfinished episodes are not kept: they never reach the replay)."""
+        return {key: value for metric in self.task_metrics for key, value in metric.state_dict().items()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for metric in self.task_metrics:
+            metric.load_state_dict(state)
+
+
+def side_by_side(frame: np.ndarray, image: np.ndarray) -> np.ndarray:
+    """Env frame [H, W, C] uint8 and a policy image [H, W, C'] in [0, 1] -> [H, 2W, C] uint8."""
+    image = (np.clip(image, 0, 1) * 255).astype(np.uint8)
+    if image.shape[-1] != frame.shape[-1]:
+        image = np.broadcast_to(image[..., :1], frame.shape)
+    return np.concatenate([frame, image], axis=1)
+
+
+def policy_images(outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """{name: images [N, H, W, C]} of the policy's `log_<name>` image outputs."""
+    return {key[len("log_"):]: value for key, value in outputs.items()
+            if key.startswith("log_") and np.ndim(value) == 4}
+
+
+class VideoRecorder:
+    """Keeps env 0's frames of one episode, once `wanted` is set, from its next episode start.
+
+    Per step, `recording(obs)` says whether this step's frames are kept (the policy then
+    adds its images), and `add(obs, outputs)` keeps them; at the episode's end `add` returns
+    {`episode/policy_<key>`: frames, `episode/policy_<key>_with_<name>`: frames | image}.
+    """
+
+    def __init__(self, keys: tuple[str, ...]):
+        self.keys = keys
+        self.wanted = False
+        self.frames: dict[str, list[np.ndarray]] | None = None
+
+    def recording(self, obs: dict[str, np.ndarray]) -> bool:
+        if obs["is_first"][0]:
+            self.frames = defaultdict(list) if self.wanted else None
+            self.wanted = False
+        return self.frames is not None
+
+    def add(self, obs: dict[str, np.ndarray], outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if self.frames is None:
+            return {}
+        images = policy_images(outputs)
+        for key in self.keys:
+            if key not in obs:
+                continue
+            self.frames[f"episode/policy_{key}"].append(obs[key][0])
+            if np.ndim(obs[key][0]) == 3:  # an image: the policy's images go next to it
+                for name, image in images.items():
+                    self.frames[f"episode/policy_{key}_with_{name}"].append(side_by_side(obs[key][0], image[0]))
+        if not obs["is_last"][0]:
+            return {}
+        videos = {k: np.stack(v) for k, v in self.frames.items()}
+        self.frames = None
+        return videos

@@ -1,0 +1,131 @@
+"""What a checkpoint of a training run holds: a registry of named parts, saved and restored by one loop.
+
+Each part has `state_dict()` and `load_state_dict(state)`: the agents, replays, driver and episode
+statistics are parts themselves; the small adapters below make parts of the loop's counters,
+torch's random generators, the metrics gathered since the last log line and the config.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from director.checkpoint import CheckpointError, load_into
+from director.logger import to_scalar
+
+
+class Part(Protocol):
+    def state_dict(self) -> Any: ...
+    def load_state_dict(self, state: Any) -> None: ...
+
+
+class RunState:
+    """Named parts, saved and loaded in the order they were added.
+
+    `add(missing=f, **parts)` makes the parts optional: loading a checkpoint that lacks one calls
+    `f()` instead (`keep` leaves the fresh value). A part saved as None counts as missing.
+    """
+
+    def __init__(self):
+        self.parts: dict[str, Part] = {}
+        self.missing: dict[str, Callable[[], None]] = {}
+
+    def add(self, missing: Callable[[], None] | None = None, **parts: Part) -> None:
+        self.parts.update(parts)
+        if missing is not None:
+            self.missing.update(dict.fromkeys(parts, missing))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {name: part.state_dict() for name, part in self.parts.items()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        absent = [name for name in self.parts if state.get(name) is None and name not in self.missing]
+        if absent:
+            raise CheckpointError(f"the checkpoint has no {', '.join(absent)}; was it written by director train?")
+        for name, part in self.parts.items():
+            if state.get(name) is None:
+                self.missing[name]()
+            else:
+                load_into(part, state[name], name)
+
+
+def keep() -> None:
+    """For `RunState.add(..., missing=keep)`: a part a checkpoint lacks keeps its fresh value."""
+
+
+class Attribute:
+    """One integer attribute of `owner` as a part."""
+
+    def __init__(self, owner: Any, name: str):
+        self.owner, self.name = owner, name
+
+    def state_dict(self) -> int:
+        return getattr(self.owner, self.name)
+
+    def load_state_dict(self, state: Any) -> None:
+        setattr(self.owner, self.name, int(state))
+
+
+class TorchRNG:
+    """torch's CPU generator."""
+
+    def state_dict(self) -> torch.Tensor:
+        return torch.get_rng_state()
+
+    def load_state_dict(self, state: torch.Tensor) -> None:
+        torch.set_rng_state(state.cpu())
+
+
+class CudaRNG:
+    """The CUDA generators; restored only onto the same number of devices."""
+
+    def state_dict(self) -> list[torch.Tensor] | None:
+        return torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+
+    def load_state_dict(self, state: list[torch.Tensor]) -> None:
+        if torch.cuda.is_available() and len(state) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all([s.cpu() for s in state])
+
+
+class Saved:
+    """A value saved with the run for its readers (the config); loading leaves it alone."""
+
+    def __init__(self, value: Any):
+        self.value = value
+
+    def state_dict(self) -> Any:
+        return self.value
+
+    def load_state_dict(self, state: Any) -> None:
+        pass
+
+
+class PendingMetrics:
+    """Metrics gathered since the last log line: {name: values}, logged as their mean."""
+
+    def __init__(self):
+        self.values: dict[str, list] = defaultdict(list)
+
+    def add(self, metrics: dict[str, Any], prefix: str = "") -> None:
+        for key, value in metrics.items():
+            self.values[prefix + key].append(value)
+
+    def means(self) -> dict[str, float]:
+        """The mean of each metric's scalars (NaNs ignored unless all are NaN); empties the buffer."""
+        means = {}
+        for key, values in self.values.items():
+            scalars = [s for s in map(to_scalar, values) if s is not None]
+            if scalars:
+                means[key] = float(np.nanmean(scalars)) if not all(np.isnan(scalars)) else float("nan")
+        self.values.clear()
+        return means
+
+    def state_dict(self) -> dict[str, list[float]]:
+        return {key: [s for s in map(to_scalar, values) if s is not None] for key, values in self.values.items()}
+
+    def load_state_dict(self, state: dict[str, list[float]]) -> None:
+        self.values = defaultdict(list, {k: list(v) for k, v in state.items()})
