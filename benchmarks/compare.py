@@ -69,8 +69,9 @@ def worker() -> None:
     request = json.loads(sys.stdin.readline())
     import torch
     agent, batch = _build(request["presets"], request["overrides"])
+    update = agent.update if hasattr(agent, "update") else agent.train  # `train(batch)` before the Agent protocol
     for _ in range(request["warmup"]):
-        agent.train(batch)
+        update(batch)
     _reply({"ready": True, "threads": torch.get_num_threads(),
             "precision": getattr(agent, "precision", "?")})
     for line in sys.stdin:
@@ -78,7 +79,7 @@ def worker() -> None:
         durations, cpu = [], time.process_time()
         for _ in range(steps):
             start = time.perf_counter()
-            agent.train(batch)
+            update(batch)
             durations.append(time.perf_counter() - start)
         _reply({"durations": durations, "cpu": time.process_time() - cpu})
 

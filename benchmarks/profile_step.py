@@ -64,12 +64,12 @@ def main(argv: list[str]) -> int:
     config = cfg.build(names or ["pinpad", "small"], overrides)
     agent, batch, device, _ = prepare(config)
     for _ in range(options["warmup"]):
-        agent.train(batch)
+        agent.update(batch)
     steps = options["steps"]
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         begin = time.perf_counter()
         for _ in range(steps):
-            agent.train(batch)
+            agent.update(batch)
         wall = (time.perf_counter() - begin) / steps
     events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
     by_kind: dict[str, float] = {}
