@@ -52,6 +52,7 @@ class VFunction(nn.Module):
         o = config.critic_opt
         self.opt = Optimizer("critic", self.net, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
         self.updates = -1  # critic updates since the last copy to the target; -1 before the first
+        self.slow_skipped = 0  # copies refused because the critic held a non-finite weight
 
     def get_extra_state(self) -> torch.Tensor:
         return torch.tensor(self.updates, dtype=torch.int64)
@@ -98,14 +99,21 @@ class VFunction(nn.Module):
 
     @torch.no_grad()
     def _update_slow(self) -> bool:
-        """Copies at critic updates 1, 101, 201, ... (spec §4.1); returns whether it copied."""
-        copy = self.updates < 0 or self.updates >= self.slow_every
-        if copy:
+        """Copies at critic updates 1, 101, 201, ... (spec §4.1); returns whether it copied.
+
+        A critic with a non-finite weight is not copied: the target keeps its weights, the copy
+        stays due and is tried again at the next update, and `slow_skipped` counts the refusal.
+        """
+        due = bool(self.updates < 0 or self.updates >= self.slow_every)
+        if due and not _all_finite(self.net.parameters()):
+            self.slow_skipped += 1
+            return False
+        if due:
             for target, source in zip(self.target_net.parameters(), self.net.parameters()):
                 target.lerp_(source, self.slow_fraction)
             self.updates = 0
         self.updates += 1
-        return copy
+        return due
 
 
 class ImagActorCritic(nn.Module):
@@ -189,6 +197,11 @@ class ImagActorCritic(nn.Module):
         metrics = {f"actent_{k}": v for k, v in ent_metrics.items()}
         metrics["actor_ent"] = dist.entropy().detach().mean()
         return loss.float(), metrics
+
+
+def _all_finite(tensors) -> bool:
+    """Whether every element of every tensor is finite (one host sync)."""
+    return bool(torch.stack([torch.isfinite(t).all() for t in tensors]).all())
 
 
 def _stats(name: str, x: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -15,6 +15,8 @@ class Normalize(nn.Module):
     transform: c = 1 − d^step, μ̂ = μ/c, var = q/c − μ̂², s = 1/max(sqrt(var), 1/max);
     `mean_std`: (x − μ̂)·s; `std`: x·s (no mean subtraction); `off`: x (statistics still tracked).
     Before the first update the transform is the identity. Gradients flow through x, not the statistics.
+    A batch whose statistics are not finite (a NaN or inf anywhere in x) is not folded in: the state
+    stays as it was and `skipped` (not saved in the state dict) counts the batch.
     """
 
     def __init__(self, impl: str = "mean_std", decay: float = 0.99, max: float = 1e8):
@@ -24,13 +26,18 @@ class Normalize(nn.Module):
         self.impl, self.decay, self.max = impl, decay, max
         for name in ("mean", "sqs", "step"):
             self.register_buffer(name, torch.zeros((), dtype=torch.float64))
+        self.register_buffer("skipped", torch.zeros((), dtype=torch.int64), persistent=False)
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
         x = x.detach().double()
-        self.step += 1
-        self.mean.mul_(self.decay).add_((1 - self.decay) * x.mean())
-        self.sqs.mul_(self.decay).add_((1 - self.decay) * (x * x).mean())
+        mean = self.decay * self.mean + (1 - self.decay) * x.mean()
+        sqs = self.decay * self.sqs + (1 - self.decay) * (x * x).mean()
+        finite = torch.isfinite(mean) & torch.isfinite(sqs)  # checked on the device: no host sync
+        self.mean.copy_(torch.where(finite, mean, self.mean))
+        self.sqs.copy_(torch.where(finite, sqs, self.sqs))
+        self.step.add_(finite.double())
+        self.skipped.add_((~finite).long())
 
     def stats(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Bias-corrected (mean, scale = 1/max(std, 1/max)), float64 scalars."""

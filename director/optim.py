@@ -111,6 +111,8 @@ class AutoAdapt(nn.Module):
     `forward(reg [..., *shape])` optionally updates the scale from the mean of `reg` over its leading axes,
     then returns (sg(scale)·reg, or −sg(scale)·reg when `inverse`; same shape as reg) and metrics
     `mean`, `std` (of reg), `scale_mean`, `scale_std` (unprefixed; the caller adds its name).
+    A regulariser with a non-finite mean in any dimension leaves the whole scale as it was; `skipped`
+    (not saved in the state dict) counts such updates.
     """
 
     def __init__(self, shape: tuple = (), target: float = 1.0, min: float = 1e-5, max: float = 1.0,
@@ -124,6 +126,7 @@ class AutoAdapt(nn.Module):
         self.inverse, self.impl = inverse, impl
         initial = scale if impl == "fixed" else 1.0  # mult/prop start at ones (spec §1.9)
         self.register_buffer("scale", torch.full(self.shape, float(initial)))
+        self.register_buffer("skipped", torch.zeros((), dtype=torch.int64), persistent=False)
 
     @torch.no_grad()
     def update(self, reg: torch.Tensor) -> None:
@@ -144,7 +147,9 @@ class AutoAdapt(nn.Module):
             new = self.scale + self.vel * direction
         else:
             return
-        self.scale.copy_(new.clamp(self.min, self.max))
+        finite = torch.isfinite(avg).all()  # checked on the device: no host sync
+        self.scale.copy_(torch.where(finite, new.clamp(self.min, self.max), self.scale))
+        self.skipped.add_((~finite).long())
 
     def forward(self, reg: torch.Tensor, update: bool = True) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         if update:
