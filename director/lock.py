@@ -1,0 +1,111 @@
+"""One writer per logdir: an exclusive OS advisory lock on `<logdir>/.lock`.
+
+`LogdirLock(logdir).acquire()` takes `flock(LOCK_EX | LOCK_NB)` on the lock file and
+writes the holder's pid and command line into it; a second process (or a second
+lock in the same process) fails at once with `LogdirLocked`, naming the holder.
+The kernel releases the lock when its file descriptor closes: on `release()`, on
+any exit of the process, and after a crash or SIGKILL, so a lock is never stale;
+the file and the pid it names stay behind and are overwritten by the next holder.
+The descriptor is not inherited by programs the holder starts (close-on-exec),
+and env workers started with `forkserver` or `spawn` do not hold it.
+
+A lock that created its logdir removes the folder again on `release()` when
+nothing but the lock file is in it, so a start that failed leaves no trace.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import pathlib
+import sys
+import time
+
+LOCK_NAME = ".lock"
+
+
+class LogdirLocked(RuntimeError):
+    """Another process holds the logdir's lock."""
+
+
+class LogdirLock:
+    def __init__(self, logdir: str | pathlib.Path, purpose: str = "train"):
+        self.logdir = pathlib.Path(logdir)
+        self.path = self.logdir / LOCK_NAME
+        self.purpose = purpose
+        self._fd: int | None = None
+        self._created_logdir = False
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def acquire(self) -> LogdirLock:
+        """Takes the lock or raises LogdirLocked at once (no waiting); OSError if the folder is unusable."""
+        if self._fd is not None:
+            return self
+        self._created_logdir = not self.logdir.exists()
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as error:
+            holder = _read_holder(fd)
+            os.close(fd)
+            if error.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise
+            raise LogdirLocked(f"the logdir {self.logdir} is in use by {holder}; wait for it to finish, "
+                               f"stop it, or choose another --logdir") from None
+        record = {"pid": os.getpid(), "purpose": self.purpose, "command": " ".join(sys.argv),
+                  "since": time.strftime("%Y-%m-%d %H:%M:%S")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        if self._created_logdir and _only_entry(self.logdir, LOCK_NAME):
+            # Unlinked while still held, so no other start can have taken it in between.
+            _remove_quietly(self.path)
+            os.close(fd)
+            try:
+                self.logdir.rmdir()
+            except OSError:
+                pass
+            return
+        os.close(fd)  # closing the descriptor releases the lock
+
+    def __enter__(self) -> LogdirLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _read_holder(fd: int) -> str:
+    """'process 1234 (director train ...)' from the lock file, or a plain description."""
+    try:
+        record = json.loads(os.pread(fd, 4096, 0).decode())
+        pid, command = int(record["pid"]), str(record.get("command", ""))
+    except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
+        return "another process (which has not yet written its pid)"
+    return f"process {pid}" + (f" ({command})" if command else "")
+
+
+def _only_entry(folder: pathlib.Path, name: str) -> bool:
+    try:
+        return [p.name for p in folder.iterdir()] == [name]
+    except OSError:
+        return False
+
+
+def _remove_quietly(path: pathlib.Path) -> None:
+    try:
+        path.unlink()
+    except OSError:
+        pass

@@ -1,0 +1,65 @@
+"""The logdir lock: one holder at a time, the holder named, released on any exit, never stale."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from director.lock import LOCK_NAME, LogdirLock, LogdirLocked
+
+HOLD = """
+import sys, time
+from director.lock import LogdirLock
+LogdirLock(sys.argv[1]).acquire()
+print("locked", flush=True)
+time.sleep(600)
+"""
+
+
+def test_second_lock_fails_at_once_naming_the_holder(tmp_path):
+    with LogdirLock(tmp_path, "train") as first:
+        assert first.held
+        with pytest.raises(LogdirLocked, match=rf"{tmp_path} is in use by process {os.getpid()} "):
+            LogdirLock(tmp_path, "eval").acquire()
+        record = json.loads((tmp_path / LOCK_NAME).read_text())
+        assert record["pid"] == os.getpid() and record["purpose"] == "train"
+    with LogdirLock(tmp_path) as again:  # released on leaving the block
+        assert again.held
+
+
+def test_lock_is_released_when_the_block_raises(tmp_path):
+    with pytest.raises(RuntimeError, match="inside"):
+        with LogdirLock(tmp_path):
+            raise RuntimeError("inside")
+    LogdirLock(tmp_path).acquire().release()
+
+
+def test_lock_of_a_killed_process_is_not_stale(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(LogdirLocked, match=rf"process {holder.pid} \(.*-c {tmp_path}\)"):
+            LogdirLock(tmp_path).acquire()
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+        holder.stdout.close()
+    with LogdirLock(tmp_path):  # the kernel dropped the dead process's lock
+        assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
+
+
+def test_lock_that_created_the_logdir_removes_it_when_nothing_else_was_written(tmp_path):
+    fresh = tmp_path / "runs" / "fresh"
+    LogdirLock(fresh).acquire().release()
+    assert not fresh.exists()
+    used = tmp_path / "used"
+    with LogdirLock(used):
+        (used / "metrics.jsonl").write_text("")
+    assert sorted(p.name for p in used.iterdir()) == [LOCK_NAME, "metrics.jsonl"]
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    LogdirLock(existing).acquire().release()
+    assert existing.is_dir()  # a folder the lock did not create is left in place
