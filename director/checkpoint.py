@@ -7,7 +7,8 @@ truncated one (only a `.<name>.<random>.tmp` leftover, which
 `remove_partial_writes` deletes on restart). Append-only files (metrics.jsonl)
 go through `append_bytes`, which cuts a failed append off again. A full disk
 or an unwritable folder raises `StorageError` naming the path. Checkpoints are
-torch state dicts loaded with `weights_only=True`.
+torch state dicts loaded with `weights_only=True`; `CheckpointDir` writes only
+finite ones and falls back past (and renames aside) those it cannot use.
 """
 
 from __future__ import annotations
@@ -171,8 +172,34 @@ def load_into(module: Any, state: dict[str, Any], name: str) -> None:
             f"(was it trained with other sizes or another agent?): {detail}") from None
 
 
+def nonfinite_entries(state: Any, prefix: str = "") -> list[str]:
+    """Dotted names of the floating-point tensors in a nested state that hold a NaN or an inf."""
+    if isinstance(state, dict):
+        return [name for key, value in state.items() for name in nonfinite_entries(value, f"{prefix}{key}.")]
+    if isinstance(state, (list, tuple)):
+        return [name for i, value in enumerate(state) for name in nonfinite_entries(value, f"{prefix}{i}.")]
+    if torch.is_tensor(state) and state.is_floating_point() and not bool(torch.isfinite(state).all()):
+        return [prefix.rstrip(".")]
+    return []
+
+
+def _describe_nonfinite(names: list[str]) -> str:
+    return ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+
+
+# What applying a state that lacks entries or holds wrong types raises (beyond CheckpointError).
+APPLY_ERRORS = (KeyError, TypeError, ValueError, IndexError, RuntimeError, AttributeError)
+
+UNUSABLE_SUFFIX = ".unusable"
+
+
 class CheckpointDir:
-    """Numbered checkpoints `ckpt_<step>.pt` in a folder; keeps the newest `keep`."""
+    """Numbered checkpoints `ckpt_<step>.pt` in a folder; keeps the newest `keep`.
+
+    Only finite states are written. A checkpoint that cannot be used (unreadable,
+    incomplete, of other shapes, non-finite) while an older one can is renamed to
+    `<name>.unusable`: kept for inspection, never again loaded, rotated or counted.
+    """
 
     PATTERN = re.compile(r"ckpt_(\d+)\.pt$")
 
@@ -192,27 +219,69 @@ class CheckpointDir:
         return paths[-1] if paths else None
 
     def save(self, step: int, state: dict[str, Any]) -> pathlib.Path:
-        """Writes `ckpt_<step>.pt` atomically, then deletes all but the newest `keep`."""
+        """Writes `ckpt_<step>.pt` atomically, then deletes all but the newest `keep` (never this one).
+
+        A state with a non-finite tensor raises CheckpointError and writes and deletes nothing.
+        """
+        bad = nonfinite_entries(state)
+        if bad:
+            raise CheckpointError(f"refusing to write the checkpoint of step {step:,}: "
+                                  f"non-finite values in {_describe_nonfinite(bad)}")
         path = self.directory / f"ckpt_{step:012d}.pt"
         save(path, state)
         for old in self.paths()[:-self.keep]:
-            _remove_quietly(str(old))
+            if old != path:
+                _remove_quietly(str(old))
         return path
 
-    def load_latest(self, map_location: str | torch.device = "cpu"
+    def load_latest(self, map_location: str | torch.device = "cpu", use=None, set_aside: bool = True
                     ) -> tuple[pathlib.Path, dict[str, Any]] | None:
-        """(path, state) of the newest readable checkpoint, or None when there is none.
+        """(path, state) of the newest usable checkpoint, or None when there is none.
 
-        A newest file that cannot be read (damaged on disk) is reported and the one
-        before it is tried; if none can be read, the first error is raised.
+        Usable: readable, every floating tensor finite, and `use(state)` (which applies the state,
+        e.g. loads it into the agent) returns without an error. Each newer unusable file is reported
+        and, with `set_aside`, renamed to `<name>.unusable`. When no checkpoint is usable nothing is
+        renamed (a config that does not fit any of them is more likely than damage to all of them)
+        and the newest one's error is raised.
         """
-        errors = []
+        errors: list[tuple[pathlib.Path, CheckpointError]] = []
         for path in reversed(self.paths()):
             try:
-                return path, load(path, map_location)
+                state = load(path, map_location)
+                _check_usable(path, state, use)
             except CheckpointError as error:
-                errors.append(error)
+                errors.append((path, error))
                 warnings.warn(f"{error}; trying an older checkpoint", RuntimeWarning, stacklevel=2)
+                continue
+            for unusable, _ in errors if set_aside else ():
+                aside = unusable.with_name(unusable.name + UNUSABLE_SUFFIX)
+                os.replace(unusable, aside)
+                warnings.warn(f"renamed the unusable checkpoint {unusable.name} to {aside.name}",
+                              RuntimeWarning, stacklevel=2)
+            return path, state
         if errors:
-            raise errors[0]
+            path, error = errors[0]
+            if len(errors) > 1:
+                raise CheckpointError(f"{error} (none of the {len(errors)} checkpoints in "
+                                      f"{self.directory} could be used)") from None
+            raise error
         return None
+
+
+def _check_usable(path: pathlib.Path, state: dict[str, Any], use) -> None:
+    """Raises CheckpointError when `state` (read from `path`) is not finite or `use(state)` fails."""
+    bad = nonfinite_entries(state)
+    if bad:
+        raise CheckpointError(f"checkpoint {path} holds non-finite values in {_describe_nonfinite(bad)}")
+    if use is None:
+        return
+    try:
+        use(state)
+    except CheckpointError as error:
+        raise CheckpointError(f"{path}: {error}") from None
+    except torch.cuda.OutOfMemoryError:
+        raise  # the device is short of memory; nothing is wrong with the file
+    except APPLY_ERRORS as error:
+        detail = f"{type(error).__name__}: {error}".splitlines()[0]
+        raise CheckpointError(f"checkpoint {path} is incomplete or not a director checkpoint "
+                              f"({detail})") from None

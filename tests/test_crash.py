@@ -284,8 +284,9 @@ def test_keeps_the_newest_checkpoints_and_skips_a_damaged_one(tmp_path):
     assert [p.name for p in folder.paths()] == ["ckpt_000000000020.pt", "ckpt_000000000030.pt"]
     newest = folder.paths()[-1]
     newest.write_bytes(newest.read_bytes()[:20])  # damaged on disk
-    with pytest.warns(RuntimeWarning, match="corrupt"):
+    with pytest.warns(RuntimeWarning) as record:
         path, state = folder.load_latest()
+    assert "corrupt" in str(record[0].message) and "renamed" in str(record[1].message)
     assert path.name == "ckpt_000000000020.pt" and state == {"step": 20}
 
 

@@ -1,0 +1,120 @@
+"""Checkpoint folders: only finite states are written, every kind of unusable checkpoint falls back
+to an older one and is renamed aside, and rotation never deletes the newest usable checkpoint."""
+
+import warnings
+
+import pytest
+import torch
+
+from director import checkpoint as ckpt
+
+
+def _state(step, value=1.0):
+    return {"step": step, "agent": {"w": torch.full((2, 3), float(value))}}
+
+
+def _fits(state):
+    """A `use` that applies a state to a [2, 3] weight the way the trainer does."""
+    weight = torch.zeros(2, 3)
+    weight.copy_(state["agent"]["w"])  # RuntimeError on another shape, KeyError when missing
+
+
+def _folder(tmp_path, keep=3, steps=(10, 20)):
+    folder = ckpt.CheckpointDir(tmp_path / "checkpoints", keep=keep)
+    for step in steps:
+        folder.save(step, _state(step))
+    return folder
+
+
+def _names(folder):
+    return sorted(p.name for p in folder.directory.iterdir())
+
+
+def test_nonfinite_entries_names_the_tensors():
+    state = {"a": torch.ones(2), "b": [torch.tensor([1.0, float("nan")]), {"c": torch.tensor(float("inf"))}],
+             "d": float("nan"), "e": torch.arange(3)}
+    assert ckpt.nonfinite_entries(state) == ["b.0", "b.1.c"]
+
+
+def test_save_refuses_a_nonfinite_state_and_deletes_nothing(tmp_path):
+    folder = _folder(tmp_path, keep=2)
+    before = _names(folder)
+    state = _state(30)
+    state["agent"]["w"][1, 2] = float("nan")
+    with pytest.raises(ckpt.CheckpointError, match="step 30: non-finite values in agent.w"):
+        folder.save(30, state)
+    assert _names(folder) == before
+
+
+def _unreadable(path):
+    path.write_bytes(path.read_bytes()[:20])
+
+
+def _incomplete(path):
+    ckpt.save(path, {"step": 20})
+
+
+def _wrong_shape(path):
+    ckpt.save(path, {"step": 20, "agent": {"w": torch.ones(4)}})
+
+
+def _nonfinite(path):
+    ckpt.save(path, _state(20, float("nan")))
+
+
+@pytest.mark.parametrize("damage, reason", [(_unreadable, "corrupt"), (_incomplete, "incomplete"),
+                                            (_wrong_shape, "incomplete"), (_nonfinite, "non-finite")])
+def test_unusable_newest_checkpoint_falls_back_and_is_renamed_aside(tmp_path, damage, reason):
+    folder = _folder(tmp_path)
+    newest = folder.latest()
+    damage(newest)
+    with pytest.warns(RuntimeWarning) as record:
+        path, state = folder.load_latest(use=_fits)
+    messages = [str(w.message) for w in record]
+    assert reason in messages[0] and "renamed the unusable checkpoint ckpt_000000000020.pt" in messages[1]
+    assert state["step"] == 10 and path == folder.paths()[-1]
+    assert _names(folder) == ["ckpt_000000000010.pt", "ckpt_000000000020.pt.unusable"]
+
+
+def test_rotation_after_a_fallback_keeps_the_checkpoint_that_loaded(tmp_path):
+    folder = _folder(tmp_path, keep=2, steps=(10, 20, 30))
+    _unreadable(folder.latest())
+    with pytest.warns(RuntimeWarning) as record:
+        path, _ = folder.load_latest(use=_fits)
+    assert len(record) == 2
+    folder.save(25, _state(25))  # the resumed run's next checkpoint
+    assert [p.name for p in folder.paths()] == [path.name, "ckpt_000000000025.pt"]
+    folder.save(26, _state(26))
+    assert [p.name for p in folder.paths()] == ["ckpt_000000000025.pt", "ckpt_000000000026.pt"]
+
+
+def test_a_new_checkpoint_is_never_rotated_away_by_higher_numbered_files(tmp_path):
+    folder = _folder(tmp_path, keep=1, steps=(50,))
+    written = folder.save(10, _state(10))
+    assert written.exists()
+
+
+def test_when_no_checkpoint_fits_nothing_is_renamed_and_the_newest_error_is_raised(tmp_path):
+    folder = _folder(tmp_path)
+    before = _names(folder)
+
+    def other_sizes(state):
+        raise ckpt.CheckpointError("does not fit the agent built from this config")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ckpt.CheckpointError, match=r"ckpt_000000000020.pt: does not fit .*none of the 2"):
+            folder.load_latest(use=other_sizes)
+    assert _names(folder) == before
+
+
+def test_set_aside_false_skips_without_renaming(tmp_path):
+    folder = _folder(tmp_path)
+    _unreadable(folder.latest())
+    with pytest.warns(RuntimeWarning, match="corrupt") as record:
+        _, state = folder.load_latest(use=_fits, set_aside=False)
+    assert len(record) == 1
+    assert state["step"] == 10 and len(folder.paths()) == 2
+
+
+def test_an_empty_folder_has_no_checkpoint(tmp_path):
+    assert ckpt.CheckpointDir(tmp_path / "none").load_latest(use=_fits) is None
