@@ -248,7 +248,7 @@ class CheckpointDir:
         for path in reversed(self.paths()):
             try:
                 state = load(path, map_location)
-                _check_usable(path, state, use)
+                check_usable(path, state, use)
             except CheckpointError as error:
                 errors.append((path, error))
                 warnings.warn(f"{error}; trying an older checkpoint", RuntimeWarning, stacklevel=2)
@@ -268,7 +268,7 @@ class CheckpointDir:
         return None
 
 
-def _check_usable(path: pathlib.Path, state: dict[str, Any], use) -> None:
+def check_usable(path: pathlib.Path, state: dict[str, Any], use) -> None:
     """Raises CheckpointError when `state` (read from `path`) is not finite or `use(state)` fails."""
     bad = nonfinite_entries(state)
     if bad:

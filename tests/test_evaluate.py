@@ -1,6 +1,8 @@
 """`director eval`: episodes with mode actions from a saved run, summary.json and videos."""
 
 import json
+import os
+import shutil
 
 import imageio.v3 as iio
 import numpy as np
@@ -9,6 +11,7 @@ import torch
 
 from director import cli
 from director.checkpoint import CheckpointDir
+from director.lock import LogdirLock
 from director.run.evaluate import EpisodeCollector, split_quota
 
 
@@ -109,3 +112,26 @@ def test_eval_without_a_checkpoint_fails_with_a_message(tmp_path, capsys):
 def test_eval_on_an_unavailable_device_fails_with_a_message(random_run, capsys):
     assert cli.main(["eval", "--logdir", str(random_run), "--device", "cuda"]) == 1
     assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_eval_falls_back_past_an_unusable_checkpoint_and_renames_it(dreamer_run, tmp_path):
+    logdir = tmp_path / "run"
+    shutil.copytree(dreamer_run, logdir)
+    folder = CheckpointDir(logdir / "checkpoints")
+    older, newest = folder.paths()[-2:]
+    torch.save({"step": 999, "agent": {"modules": {}}}, newest)  # readable, but half an agent
+    with pytest.warns(RuntimeWarning) as record:
+        assert cli.main(["eval", "--logdir", str(logdir), "--episodes", "1"]) == 0
+    assert "does not fit" in str(record[0].message) and "renamed" in str(record[1].message)
+    assert summary(logdir)["checkpoint"] == str(older)
+    assert newest.with_name(newest.name + ".unusable").exists() and folder.latest() == older
+
+
+def test_eval_into_a_locked_logdir_fails_at_once_and_out_elsewhere_works(random_run, tmp_path, capsys):
+    with LogdirLock(random_run, "train"):
+        assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "1"]) == 1
+        err = capsys.readouterr().err
+        assert f"in use by process {os.getpid()}" in err and "--out DIR" in err
+        out = tmp_path / "elsewhere"
+        assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "1", "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["episodes"] == 1

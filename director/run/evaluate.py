@@ -1,23 +1,29 @@
 """`director eval`: run a trained agent for N episodes with mode actions and report its return.
 
     director eval --logdir X [--checkpoint FILE] [--episodes N] [--video] [--task T]
-                  [--greedy-manager] [--device D] [--seed S]
+                  [--greedy-manager] [--device D] [--seed S] [--out DIR]
 
 Loads `X/config.yaml` (or the config inside the checkpoint) and the newest
-checkpoint of `X/checkpoints/` (or FILE) onto the requested device, whatever
-device it was trained on, builds fresh envs in this process and runs the
+usable checkpoint of `X/checkpoints/` (or FILE) onto the requested device,
+whatever device it was trained on: like training, it falls back past a
+checkpoint that is unreadable, incomplete, of other sizes or non-finite, and
+renames that one aside. It builds fresh envs in this process and runs the
 agent with `policy(obs, state, mode='eval')`. The Director manager still
 samples its goals, as in the reference, unless `--greedy-manager`
 (config `greedy_manager: true`).
 
-Writes `X/eval/summary.json` (returns, lengths, mean, std, checkpoint, step)
-and with `--video` one MP4 per episode, `X/eval/episode_<i>.mp4`: the env
-frame, with the images the policy shows next to it (Director: the decoded goal).
+Writes `DIR/summary.json` (default DIR = `X/eval`; returns, lengths, mean,
+std, checkpoint, step) and with `--video` one MP4 per episode,
+`DIR/episode_<i>.mp4`: the env frame, with the images the policy shows next
+to it (Director: the decoded goal). Writing inside X takes X's lock (director/lock.py),
+so that fails at once while a trainer runs there; with DIR outside X the run
+is only read (nothing renamed aside) and training may go on.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import pathlib
 import sys
@@ -28,6 +34,7 @@ import torch
 
 from director import checkpoint as ckpt
 from director import config as cfg
+from director.lock import LogdirLock, LogdirLocked
 from director.run.build import make_agent, make_driver, resolve_device
 from director.run.episodes import policy_images, side_by_side
 
@@ -78,35 +85,46 @@ def split_quota(episodes: int, envs: int) -> list[int]:
     return [episodes // envs + (i < episodes % envs) for i in range(envs)]
 
 
-def load_run(logdir: pathlib.Path, checkpoint: pathlib.Path | None, device: torch.device
-             ) -> tuple[cfg.Config, dict[str, Any], pathlib.Path]:
-    """(config, checkpoint state on `device`, checkpoint path) of the run in `logdir`."""
-    if checkpoint is None:
-        checkpoint = ckpt.CheckpointDir(logdir / "checkpoints").latest()
-        if checkpoint is None:
-            raise ckpt.CheckpointError(f"no checkpoint in {logdir / 'checkpoints'}; train the run first "
-                                       f"(director train --logdir {logdir}) or pass --checkpoint FILE")
-    state = ckpt.load(checkpoint, map_location=device)
+def run_config(logdir: pathlib.Path, checkpoint: pathlib.Path | None) -> cfg.Config:
+    """The run's config: `logdir/config.yaml`, else the config inside the checkpoint (FILE or the newest)."""
     config_path = logdir / "config.yaml"
     if config_path.exists():
-        config = cfg.Config.load(config_path)
-    elif "config" in state:
-        config = cfg.defaults().update(state["config"], source=f"the config inside {checkpoint}")
+        return cfg.Config.load(config_path)
+    if checkpoint is None:
+        found = ckpt.CheckpointDir(logdir / "checkpoints").load_latest(set_aside=False)
+        if found is None:
+            raise _no_checkpoint(logdir)
+        checkpoint, state = found
     else:
+        state = ckpt.load(checkpoint)
+    if "config" not in state:
         raise cfg.ConfigError(f"{config_path} does not exist and {checkpoint} holds no config")
-    return config, state, checkpoint
+    return cfg.defaults().update(state["config"], source=f"the config inside {checkpoint}")
 
 
-def build_agent(config: cfg.Config, state: dict[str, Any], amount: int, device: torch.device):
-    """(agent with the checkpoint's weights, driver of `amount` in-process envs) for `config`."""
-    driver = make_driver(config.update({"env.parallel": "none"}), amount=amount)
-    try:
-        agent = make_agent(config, driver.obs_space, driver.act_space, device)
+def load_weights(agent, logdir: pathlib.Path, checkpoint: pathlib.Path | None, device: torch.device,
+                 set_aside: bool) -> tuple[pathlib.Path, dict[str, Any]]:
+    """Loads FILE, or the newest usable checkpoint of the run, into `agent`; returns (path, state).
+
+    Without FILE an unusable checkpoint falls back to the one before it, as in training (renamed
+    aside when `set_aside`); FILE itself must be usable.
+    """
+    def use(state):
         ckpt.load_into(agent, state["agent"], "agent")
-    except BaseException:
-        driver.close()
-        raise
-    return agent, driver
+
+    if checkpoint is not None:
+        state = ckpt.load(checkpoint, map_location=device)
+        ckpt.check_usable(checkpoint, state, use)
+        return checkpoint, state
+    found = ckpt.CheckpointDir(logdir / "checkpoints").load_latest(device, use=use, set_aside=set_aside)
+    if found is None:
+        raise _no_checkpoint(logdir)
+    return found
+
+
+def _no_checkpoint(logdir: pathlib.Path) -> ckpt.CheckpointError:
+    return ckpt.CheckpointError(f"no checkpoint in {logdir / 'checkpoints'}; train the run first "
+                                f"(director train --logdir {logdir}) or pass --checkpoint FILE")
 
 
 def run_episodes(agent, driver, episodes: int, video_key: str | None) -> list[dict[str, Any]]:
@@ -135,6 +153,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--greedy-manager", action="store_true",
                         help="Director: the manager takes its mode goal (config greedy_manager: true)")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
+    parser.add_argument("--out", type=pathlib.Path, default=None,
+                        help="folder for summary.json and videos (default LOGDIR/eval); a folder outside "
+                             "LOGDIR does not need the logdir's lock, e.g. while training continues")
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of the eval envs and of sampling (default: the run's seed + 1)")
     args = parser.parse_args(argv)
@@ -144,24 +165,43 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
-    """Runs the evaluation described by parsed arguments; returns the summary it wrote."""
+    """Runs the evaluation described by parsed arguments; returns the summary it wrote.
+
+    Writing into the logdir (the default `--out`) takes the logdir's lock, so it fails at once
+    while a trainer runs there; an `--out` elsewhere reads the run without the lock.
+    """
     try:
         device = resolve_device(args.device)
     except RuntimeError as error:  # no CUDA, or a name torch does not know
         raise cfg.ConfigError(f"--device {args.device}: {error}; accepted: auto, cpu, cuda, cuda:N") from None
     logdir = args.logdir
-    config, state, path = load_run(logdir, args.checkpoint, device)
-    step = int(state.get("step", 0))
+    out = args.out or logdir / "eval"
+    writes_logdir = out.resolve().is_relative_to(logdir.resolve())
+    lock = LogdirLock(logdir, "eval") if writes_logdir else contextlib.nullcontext()
+    try:
+        with lock:
+            return _evaluate(args, device, out, set_aside=writes_logdir)
+    except LogdirLocked as error:
+        raise LogdirLocked(f"{error}; or write the evaluation elsewhere with --out DIR") from None
+
+
+def _evaluate(args: argparse.Namespace, device: torch.device, out: pathlib.Path, set_aside: bool
+              ) -> dict[str, Any]:
+    logdir = args.logdir
+    config = run_config(logdir, args.checkpoint)
     seed = args.seed if args.seed is not None else config.seed + 1
-    overrides: dict[str, Any] = {"device": str(device), "seed": seed}
+    overrides: dict[str, Any] = {"device": str(device), "seed": seed, "env.parallel": "none"}
     if args.task:
         overrides["task"] = args.task
     if args.greedy_manager:
         overrides["greedy_manager"] = True
     config = config.update(overrides, source="director eval")
     torch.manual_seed(seed)
-    agent, driver = build_agent(config, state, amount=min(args.episodes, config.env.amount), device=device)
+    driver = make_driver(config, amount=min(args.episodes, config.env.amount))
     try:
+        agent = make_agent(config, driver.obs_space, driver.act_space, device)
+        path, state = load_weights(agent, logdir, args.checkpoint, device, set_aside)
+        step = int(state.get("step", 0))
         keys = [k for k in config.train.log_keys_video if k in driver.obs_space.spaces]
         key = keys[0] if args.video and keys else None
         if args.video and key is None:
@@ -171,7 +211,6 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         driver.close()
     returns = [e["return"] for e in episodes]
     lengths = [e["length"] for e in episodes]
-    out = logdir / "eval"
     videos = []
     if key is not None:
         from director.logger import write_mp4
@@ -199,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
         evaluate(args)
-    except (ckpt.CheckpointError, ckpt.StorageError, cfg.ConfigError, EnvError) as error:
+    except (ckpt.CheckpointError, ckpt.StorageError, cfg.ConfigError, EnvError, LogdirLocked) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     return 0
