@@ -6,6 +6,9 @@ complete episode is stacked once into contiguous `[L, ...]` arrays and inserted.
 from an unfinished episode can be sampled. Episodes shorter than the chunk length are
 dropped (and counted).
 
+An episode with a NaN or inf in any float value is dropped (counted, with a warning naming the
+key), so no batch ever holds one.
+
 Memory holds the newest episodes up to `capacity` steps; older ones are evicted first in,
 first out, whole, and the newest episode is always kept even if it alone exceeds capacity.
 
@@ -75,6 +78,7 @@ class Replay:
         self.dropped_short = 0
         self.evicted = 0
         self.corrupt_files = 0
+        self.nonfinite_dropped = 0
 
     # ------------------------------------------------------------------ inserting
 
@@ -103,15 +107,23 @@ class Replay:
             del self._ongoing[worker]
             episode = {key: np.stack([s[key] for s in buffer]) for key in step}
             buffer.clear()  # drop the per-step copies before the episode is kept
-            self.add_episode(episode)
+            self.add_episode(episode, what=f"the episode of worker {worker}")
 
-    def add_episode(self, episode: dict[str, np.ndarray]) -> None:
-        """Inserts a complete episode of `[L, ...]` arrays; drops it if L < chunk."""
+    def add_episode(self, episode: dict[str, np.ndarray], what: str = "an episode") -> None:
+        """Inserts a complete episode of `[L, ...]` arrays; drops it if L < chunk or a value is not finite."""
         episode = {key: _stored_value(value, copy=False) for key, value in episode.items()
                    if not key.startswith("log_")}
         length = _episode_length(episode)
         if length < self.chunk:
             self.dropped_short += 1  # spec §5: shorter than the chunk -> dropped entirely
+            return
+        bad = _nonfinite_keys(episode)
+        if bad:
+            self.nonfinite_dropped += 1
+            message = (f"replay dropped {what} ({length} steps): non-finite values in "
+                       f"{', '.join(repr(k) for k in bad)}")
+            log.warning(message)
+            warnings.warn(message, RuntimeWarning, stacklevel=2)
             return
         self._check_signature(episode, "episode")
         if self.directory is not None:
@@ -193,8 +205,9 @@ class Replay:
 
         Files are taken newest first while their summed length fits the capacity (the
         newest always), which is the set FIFO eviction would have kept. Unreadable,
-        truncated or mismatching files are skipped and counted in `corrupt_files`;
-        `.tmp` leftovers of interrupted writes are ignored. Loaded episodes are not re-written.
+        truncated, mismatching or non-finite files, and files whose contents do not
+        match the length in their name, are skipped with a warning and counted in
+        `corrupt_files`; `.tmp` leftovers of interrupted writes are ignored. Loaded episodes are not re-written.
         """
         if self._episodes or self._ongoing:
             raise RuntimeError("Replay.load() fills an empty replay; call it before adding transitions")
@@ -213,13 +226,13 @@ class Replay:
             if length < self.chunk:
                 self.dropped_short += 1
                 continue
-            if loaded and total + length > self.capacity:
-                break
             try:
                 episode = self._read(path, length)
             except Exception as error:  # numpy/zipfile/zlib raise many types for a damaged file
                 bad.append(f"{path.name}: {type(error).__name__}: {error}")
                 continue
+            if loaded and total + length > self.capacity:
+                break  # read first: only a file whose contents confirm its length ends the loading
             if self._signature is None:
                 self._signature = _signature_of(episode)
             loaded.append((episode, length))
@@ -241,6 +254,9 @@ class Replay:
         if found != length:
             raise ValueError(f"holds {found} steps but its name says {length}")
         self._check_signature(episode, "file")
+        nonfinite = _nonfinite_keys(episode)
+        if nonfinite:
+            raise ValueError(f"non-finite values in {', '.join(repr(k) for k in nonfinite)}")
         return episode
 
     # ------------------------------------------------------------------ bookkeeping
@@ -248,7 +264,7 @@ class Replay:
     def stats(self) -> dict[str, int]:
         return {"replay_steps": self.steps, "replay_episodes": self.episodes,
                 "dropped_short": self.dropped_short, "evicted": self.evicted,
-                "corrupt_files": self.corrupt_files}
+                "corrupt_files": self.corrupt_files, "nonfinite_dropped": self.nonfinite_dropped}
 
     def state_dict(self) -> dict:
         """The sampling RNG state (plain dicts and ints; fits `torch.load(weights_only=True)`)."""
@@ -279,6 +295,12 @@ def _episode_length(episode: dict[str, np.ndarray]) -> int:
     if len(set(lengths.values())) != 1 or None in lengths.values():
         raise ValueError(f"episode arrays must share the leading length L; got {lengths}")
     return next(iter(lengths.values()))
+
+
+def _nonfinite_keys(episode: dict[str, np.ndarray]) -> list[str]:
+    """The keys of float arrays that hold a NaN or an inf."""
+    return [key for key, value in episode.items()
+            if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all()]
 
 
 def _signature_of(episode: dict[str, np.ndarray]) -> Signature:

@@ -1,5 +1,6 @@
 """Tests for director/replay.py (spec §5)."""
 
+import io
 import warnings
 
 import numpy as np
@@ -118,7 +119,7 @@ def test_eviction_is_fifo_respects_capacity_and_keeps_one():
     replay.add_episode(make_episode(40, tag=5))  # alone larger than capacity: kept, all others go
     assert [int(e["reward"][0]) // 1000 for e in replay._episodes] == [5]
     assert replay.stats() == {"replay_steps": 40, "replay_episodes": 1, "dropped_short": 0,
-                              "evicted": 4, "corrupt_files": 0}
+                              "evicted": 4, "corrupt_files": 0, "nonfinite_dropped": 0}
 
 
 def test_episode_choice_is_uniform_over_episodes_not_lengths():
@@ -269,3 +270,42 @@ def test_load_refuses_a_non_empty_replay(tmp_path):
     with pytest.raises(RuntimeError, match="empty replay"):
         replay.load()
     assert Replay(tmp_path / "missing", capacity=1000, chunk=4).load() == (0, 0)
+
+
+def test_a_file_whose_name_claims_too_many_steps_is_skipped_with_a_warning(tmp_path):
+    writer = Replay(tmp_path, capacity=1000, chunk=4)
+    for tag in range(1, 9):
+        writer.add_episode(make_episode(10, tag))
+    newest = max(tmp_path.glob("*.npz"), key=lambda p: p.name)
+    newest.rename(newest.with_name(newest.name.replace("-10.npz", "-99999.npz")))
+    reader = Replay(tmp_path, capacity=1000, chunk=4)
+    with pytest.warns(RuntimeWarning, match="holds 10 steps but its name says 99999"):
+        assert reader.load() == (7, 70)
+    assert reader.stats()["corrupt_files"] == 1
+
+
+def test_a_nonfinite_episode_is_dropped_counted_and_named(tmp_path):
+    replay = Replay(tmp_path, capacity=1000, chunk=4)
+    replay.add_episode(make_episode(10, tag=1))
+    bad = make_episode(10, tag=2)
+    bad["vector"][4, 1] = np.inf
+    steps = list(transitions(bad))
+    with pytest.warns(RuntimeWarning, match=r"the episode of worker 3 \(10 steps\): non-finite values in 'vector'"):
+        for step in steps:
+            replay.add(step, worker=3)
+    assert replay.episodes == 1 and replay.stats()["nonfinite_dropped"] == 1
+    assert len(list(tmp_path.glob("*.npz"))) == 1  # nothing written
+    assert np.isfinite(replay.sample(20)["vector"]).all()
+
+
+def test_a_nonfinite_episode_file_is_skipped_on_load(tmp_path):
+    writer = Replay(tmp_path, capacity=1000, chunk=4)
+    writer.add_episode(make_episode(10, tag=1))
+    bad = make_episode(12, tag=2)
+    bad["reward"][3] = np.nan
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **bad)
+    (tmp_path / "20991231T235959999999-ffff-12.npz").write_bytes(buffer.getvalue())
+    reader = Replay(tmp_path, capacity=1000, chunk=4)
+    with pytest.warns(RuntimeWarning, match="non-finite values in 'reward'"):
+        assert reader.load() == (1, 10)
