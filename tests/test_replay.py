@@ -276,8 +276,8 @@ def test_a_file_whose_name_claims_too_many_steps_is_skipped_with_a_warning(tmp_p
     writer = Replay(tmp_path, capacity=1000, chunk=4)
     for tag in range(1, 9):
         writer.add_episode(make_episode(10, tag))
-    newest = max(tmp_path.glob("*.npz"), key=lambda p: p.name)
-    newest.rename(newest.with_name(newest.name.replace("-10.npz", "-99999.npz")))
+    second = sorted(tmp_path.glob("*.npz"), key=lambda p: p.name)[-2]  # right after the newest
+    second.rename(second.with_name(second.name.replace("-10.npz", "-99999.npz")))
     reader = Replay(tmp_path, capacity=1000, chunk=4)
     with pytest.warns(RuntimeWarning, match="holds 10 steps but its name says 99999"):
         assert reader.load() == (7, 70)
