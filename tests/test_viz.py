@@ -116,3 +116,31 @@ def test_episode_goal_strip_takes_the_last_step_of_each_goal_period():
     assert strip.shape == (4, 3 * 10, 3)
     assert [int(strip[0, 10 * i, 0]) for i in range(3)] == [7, 15, 23]
     assert (strip[:, 8:10] == 255).all()
+
+
+MALFORMED = [b'[1, 2]', b'3', b'"text"', b'null', b'{"episode/score": 9}', b'{"step": "300"}',
+             b'{"step": true, "episode/score": 9}', b'{"step": NaN, "episode/score": 9}',
+             b'{"step": 350, "episode/score": "high"}', b'{"step": 360, "episode/score": false}',
+             b'\xff\xfe{"step": 400}', b'{"step": 500, "episode/sc']
+
+
+def test_viz_skips_lines_that_are_not_metric_records(tmp_path, capsys):
+    logdir = fake_run(tmp_path, "d0", 0, "dreamer", [1, 2])
+    with open(logdir / "metrics.jsonl", "ab") as file:
+        file.write(b"\n".join(MALFORMED) + b"\n" + b'{"step": 600, "episode/score": 5}\n')
+    assert cli.main(["viz", "--logdir", str(logdir)]) == 0
+    assert "skipped 10 line(s) that are not metric records" in capsys.readouterr().out
+    from director.viz import load_run
+    steps, values = load_run(logdir).curve("episode/score")
+    np.testing.assert_array_equal(steps, [100, 200, 600])
+    np.testing.assert_array_equal(values, [1, 2, 5])
+    assert (logdir / "viz" / "episode_score.png").exists()
+
+
+def test_resume_drops_lines_that_are_not_metric_records(tmp_path):
+    from director.logger import JSONLOutput
+    path = tmp_path / "metrics.jsonl"
+    path.write_bytes(b'{"step": 1}\n' + b"\n".join(MALFORMED) + b'\n{"step": 2}\n{"step": 3}\n')
+    assert JSONLOutput(tmp_path).truncate_after(350) == len(MALFORMED) - 1  # step 350 is a record
+    assert path.read_bytes() == b'{"step": 1}\n{"step": 350, "episode/score": "high"}\n{"step": 2}\n' \
+        b'{"step": 3}\n'
