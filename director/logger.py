@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable
+from director.console import say
 
 
 def to_scalar(value: Any) -> float | None:
@@ -106,7 +107,7 @@ class TerminalOutput:
                                                 "train/model_loss", "fps") if k in scalars)
         if extra > 0:
             parts.append(f"(+{extra} metrics)")
-        print(" | ".join(parts), file=self.stream, flush=True)
+        say(" | ".join(parts), file=self.stream)  # a closed pipe does not stop the run
 
 
 class JSONLOutput:

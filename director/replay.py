@@ -36,6 +36,7 @@ import warnings
 import numpy as np
 
 from director.checkpoint import atomic_write_bytes
+from director.finite import nonfinite_keys
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +118,7 @@ class Replay:
         if length < self.chunk:
             self.dropped_short += 1  # spec §5: shorter than the chunk -> dropped entirely
             return
-        bad = _nonfinite_keys(episode)
+        bad = nonfinite_keys(episode)
         if bad:
             self.nonfinite_dropped += 1
             message = (f"replay dropped {what} ({length} steps): non-finite values in "
@@ -254,7 +255,7 @@ class Replay:
         if found != length:
             raise ValueError(f"holds {found} steps but its name says {length}")
         self._check_signature(episode, "file")
-        nonfinite = _nonfinite_keys(episode)
+        nonfinite = nonfinite_keys(episode)
         if nonfinite:
             raise ValueError(f"non-finite values in {', '.join(repr(k) for k in nonfinite)}")
         return episode
@@ -295,12 +296,6 @@ def _episode_length(episode: dict[str, np.ndarray]) -> int:
     if len(set(lengths.values())) != 1 or None in lengths.values():
         raise ValueError(f"episode arrays must share the leading length L; got {lengths}")
     return next(iter(lengths.values()))
-
-
-def _nonfinite_keys(episode: dict[str, np.ndarray]) -> list[str]:
-    """The keys of float arrays that hold a NaN or an inf."""
-    return [key for key, value in episode.items()
-            if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all()]
 
 
 def _signature_of(episode: dict[str, np.ndarray]) -> Signature:
