@@ -63,24 +63,50 @@ class FlakyEnv(gym.Env):
         return {"image": image}, 1.0, False, self.t >= self.length, {}
 
 
-class NanReward(gym.Wrapper):
-    """Pin Pad whose rewards are NaN: every world-model loss is non-finite."""
+class BrokenEnv(FlakyEnv):
+    """Raises at step `fail_at` of every episode, in every worker."""
 
     def step(self, action):
-        obs, _, terminated, truncated, info = self.env.step(action)
-        return obs, float("nan"), terminated, truncated, info
+        if self.t + 1 == self.fail_at:
+            raise RuntimeError("BrokenEnv always fails")
+        return super().step(action)
 
 
-def make_nan_env(task, **options):
-    from director.envs import pinpad
-    return NanReward(pinpad.make("pinpad_three", **{k: v for k, v in options.items() if k == "size"}))
+class NanObservation(FlakyEnv):
+    """A float observation `x` besides the image; NaN at step `fail_at` (0: the reset) of the episodes in
+    `bad_episodes` (counted from 0), or of every episode when `bad_episodes` is None."""
+
+    observation_space = gym.spaces.Dict({"image": FlakyEnv.observation_space["image"],
+                                         "x": gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)})
+
+    def __init__(self, fail_at=3, length=10, bad_episodes=None):
+        super().__init__(fail_at=fail_at, length=length)
+        self.bad_episodes, self.episode = bad_episodes, -1
+
+    def reset(self, *, seed=None, options=None):
+        self.episode += 1
+        obs, info = super().reset(seed=seed)
+        bad = self.fail_at == 0 and (self.bad_episodes is None or self.episode in self.bad_episodes)
+        return {**obs, "x": np.array([0.0, np.nan if bad else 0.0], np.float32)}, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        bad = self.bad_episodes is None or self.episode in self.bad_episodes
+        x = np.array([self.t, np.nan if bad and self.t == self.fail_at else 0.0], np.float32)
+        return {**obs, "x": x}, reward, terminated, truncated, info
 
 
-def register_test_envs():
-    """Registers the task `test_nan_reward` (used in-process: env.parallel none)."""
-    from director.envs import Suite, register
-    register(Suite(name="test_nan", pattern="test_nan_reward", factory="test_crash:make_nan_env",
-                   tasks=("test_nan_reward",)))
+def poison_replay_samples():
+    """Every batch the replay samples has NaN rewards: every world-model loss is non-finite. (The driver
+    keeps a NaN that an env returns out of the replay, so a batch is poisoned here instead.)"""
+    from director.replay import Replay
+    sample = Replay.sample
+
+    def nan_sample(self, batch, out=None):
+        out = sample(self, batch, out)
+        out["reward"] = np.full_like(out["reward"], np.nan)
+        return out
+    Replay.sample = nan_sample
 
 
 # --------------------------------------------------------------------------- helpers
@@ -346,12 +372,12 @@ def test_nonfinite_updates_are_counted_and_divergence_stops_with_a_checkpoint(tm
 
 def test_cli_reports_divergence_without_a_traceback(tmp_path):
     logdir = tmp_path / "run"
-    args = ["train", "--configs", "pinpad", "debug", "--agent", "dreamer", "--task", "test_nan_reward",
+    args = ["train", "--configs", "pinpad", "debug", "--agent", "dreamer", "--task", "pinpad_three",
             "--logdir", str(logdir), "--device", "cpu", "--threads", "1", "--env.length", "20",
             "--train.train_fill", "40", "--train.eval_fill", "0", "--train.train_every", "10",
             "--train.max_nonfinite", "2"]
     code = (f"import sys; sys.path.insert(0, {str(TESTS)!r}); import test_crash; "
-            f"test_crash.register_test_envs(); from director import cli; sys.exit(cli.main({args!r}))")
+            f"test_crash.poison_replay_samples(); from director import cli; sys.exit(cli.main({args!r}))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
                             timeout=300)
     assert result.returncode == 1, result.stdout + result.stderr
@@ -468,13 +494,80 @@ def test_env_worker_that_crashes_or_hangs_is_restarted_and_counted(tmp_path, mod
         policy = lambda obs, state: (np.eye(2, dtype=np.float32)[np.zeros(len(obs["is_first"]), int)], state)
         for _ in range(20):
             driver.step(policy)
-        assert driver.stats() == {"driver/env_restarts": 1.0, "driver/dropped_episodes": 1.0}
+        assert driver.stats() == {"driver/env_restarts": 1.0, "driver/dropped_episodes": 1.0,
+                                  "driver/nonfinite_obs": 0.0}
     assert os.path.exists(marker)
     firsts = [t for t, transition in enumerate(seen[0]) if transition["is_first"]]
     # env 0: reset, steps 1..3, then the failure at step 4 -> a fresh worker's reset; full episodes after
     assert firsts[:3] == [0, 4, 15]
     assert [int(t["image"][0, 0, 0]) for t in seen[0][4:15]] == list(range(11))
     assert [t for t, transition in enumerate(seen[1]) if transition["is_first"]] == [0, 11]  # unaffected
+
+
+def _first_action(obs, state):
+    return np.eye(2, dtype=np.float32)[np.zeros(len(obs["is_first"]), int)], state
+
+
+def test_an_env_that_always_fails_backs_off_exponentially_then_stops(monkeypatch, capsys):
+    from director.run import driver as driver_module
+    from director.run.driver import EnvFailed
+    delays = []
+    monkeypatch.setattr(driver_module, "time", type("Clock", (), {"sleep": staticmethod(delays.append)}))
+    makers = [functools.partial(FlakyEnv), functools.partial(BrokenEnv, fail_at=2)]
+    with Driver(makers, parallel=True, timeout=5.0, max_failures=4, backoff=0.5, max_backoff=1.5) as driver:
+        driver.step(_first_action)  # resets
+        with pytest.raises(EnvFailed, match=r"env 1 failed 4 times in a row .*BrokenEnv always fails"):
+            for _ in range(10):
+                driver.step(_first_action)
+        assert driver.restarts == 3
+    assert delays == [0.5, 1.0]  # before the 2nd and 3rd restart; none before the 1st
+    printed = capsys.readouterr().out
+    assert "env 1 crashed (RuntimeError: BrokenEnv always fails); restarting it (failure 1 in a row" in printed
+
+
+def test_failures_separated_by_finished_episodes_do_not_add_up():
+    makers = [functools.partial(NanObservation, fail_at=2, length=3, bad_episodes=range(0, 40, 2))]
+    with Driver(makers, parallel=False, max_failures=2) as driver:
+        for _ in range(60):  # 6 steps per pair: a bad episode cut at its NaN, then a finished one
+            driver.step(_first_action)
+        assert driver.nonfinite == 10 and driver.dropped_episodes == 10
+
+
+@pytest.mark.parametrize("parallel, restart, why", [(False, True, "env.parallel is none"),
+                                                    (True, False, r"restarts are off \(env.restart false\)")])
+def test_a_crash_that_may_not_be_restarted_is_a_clear_error(tmp_path, parallel, restart, why):
+    from director.run.driver import EnvFailed
+    makers = [functools.partial(FlakyEnv, str(tmp_path / "marker"), fail_at=2)]
+    with Driver(makers, parallel=parallel, restart=restart, timeout=5.0) as driver:
+        driver.step(_first_action)
+        with pytest.raises(EnvFailed, match=f"env 0 crashed and {why}, so it is not restarted: "
+                                            r".*FlakyEnv failed on purpose"):
+            driver.step(_first_action)
+            driver.step(_first_action)
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_a_nonfinite_observation_is_named_and_its_episode_dropped(parallel, capsys):
+    makers = [functools.partial(FlakyEnv), functools.partial(NanObservation, fail_at=3, bad_episodes=[0])]
+    seen = []
+    with Driver(makers, parallel=parallel, timeout=5.0) as driver:
+        driver.on_step(lambda transition, i: seen.append((i, transition)) if i == 1 else None)
+        for _ in range(15):
+            driver.step(_first_action)
+        assert driver.stats()["driver/nonfinite_obs"] == 1.0 and driver.stats()["driver/dropped_episodes"] == 1.0
+        assert driver.restarts == 0  # a reset, not a restart
+    assert "[driver] env 1 returned non-finite values in 'x'; dropping its episode and resetting it" \
+        in capsys.readouterr().out
+    assert all(np.isfinite(t["x"]).all() for _, t in seen)
+    firsts = [k for k, (_, t) in enumerate(seen) if t["is_first"]]
+    assert firsts == [0, 3, 14]  # steps 1, 2 of the bad episode, then a fresh episode in place of step 3
+
+
+def test_an_env_that_always_returns_nan_stops_after_max_failures():
+    from director.run.driver import EnvFailed
+    with Driver([functools.partial(NanObservation, fail_at=0)], parallel=False, max_failures=3) as driver:
+        with pytest.raises(EnvFailed, match=r"env 0 failed 3 times in a row .*non-finite values in 'x'"):
+            driver.step(_first_action)
 
 
 def test_driver_state_round_trip_reseeds_the_envs_deterministically():

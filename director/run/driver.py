@@ -10,7 +10,15 @@ an all-zero action.
 Envs run in worker processes (`parallel=True`) or in this process. A worker
 that crashes or does not answer within `timeout` seconds is restarted; the
 episode it was in is dropped (the restart is emitted as a reset transition, so
-the replay discards the unfinished episode) and counted in `stats()`.
+the replay discards the unfinished episode) and counted in `stats()`. The k-th
+consecutive failure of one env waits `backoff`·2^(k−2) seconds (at most
+`max_backoff`; none for the first) before its restart, and its
+`max_failures`-th failure in a row stops with `EnvFailed`, as does any crash of
+an env in this process or with restarts off. Failures count as in a row until
+the env finishes an episode or runs `HEALTHY_STEPS` steps without one.
+An observation or reward with a NaN or inf is reported with its key and env;
+that env's episode is dropped in the same way and the env reset (a failure too,
+without a restart).
 
 `state_dict()` holds the driver's counters and the policy's per-env state; after
 `load_state_dict` (resuming a run) every env starts a new episode with a seed
@@ -22,6 +30,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import signal
+import time
 import traceback
 from collections.abc import Callable
 from typing import Any
@@ -29,10 +38,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from director.console import say
 from director.envs import EnvError
+from director.finite import nonfinite_keys
 from director.spaces import ActionSpace
 
 Transition = dict[str, Any]
+HEALTHY_STEPS = 1000  # an env that ran this many steps, or finished an episode, has its failures forgiven
 Policy = Callable[[dict[str, np.ndarray], Any], tuple[np.ndarray, Any]]
 
 
@@ -100,7 +112,15 @@ def _worker(conn, make, seed):
 
 
 class EnvCrashed(RuntimeError):
-    pass
+    """One env worker crashed, hung or broke its pipe (the driver restarts it)."""
+
+
+class EnvFailed(RuntimeError):
+    """An env crashed and cannot be restarted, or failed `max_failures` times in a row."""
+
+
+class NonFiniteObservation(RuntimeError):
+    """An env returned a NaN or inf (the driver drops the episode and resets the env)."""
 
 
 class ProcessEnv:
@@ -113,7 +133,11 @@ class ProcessEnv:
         self.process.start()
         child.close()
         self.timeout = timeout
-        _, spaces = self._receive(timeout=max(timeout, 120.0))
+        try:
+            _, spaces = self._receive(timeout=max(timeout, 120.0))
+        except BaseException:
+            self.kill()  # a worker that did not start is not left running
+            raise
         self.observation_space, self.action_space = spaces
 
     def send(self, command: str, payload: Any = None) -> None:
@@ -165,7 +189,10 @@ class LocalEnv:
         self._result: Transition | None = None
 
     def send(self, command: str, payload: Any = None) -> None:
-        self._result = self.runner.reset(payload) if command == "reset" else self.runner.step(payload)
+        try:
+            self._result = self.runner.reset(payload) if command == "reset" else self.runner.step(payload)
+        except Exception as error:  # the env's own failure; the driver decides what happens next
+            raise EnvCrashed(f"env raised {type(error).__name__}: {error}") from error
 
     def receive(self) -> Transition:
         result, self._result = self._result, None
@@ -188,18 +215,24 @@ class Driver:
 
     def __init__(self, makers: list[Callable[[], gym.Env]], parallel: bool = True,
                  restart: bool = True, timeout: float = 120.0, seed: int = 0,
-                 context: str = "forkserver", max_restarts: int = 100):
+                 context: str = "forkserver", max_failures: int = 5, backoff: float = 1.0,
+                 max_backoff: float = 60.0):
         if not makers:
             raise ValueError("the driver needs at least one env")
+        if max_failures < 1:
+            raise ValueError(f"max_failures must be >= 1, got {max_failures}")
         self.makers = makers
         self.parallel = parallel
         self.restart = restart
         self.timeout = timeout
         self.context = context
         self.seed = seed
-        self.max_restarts = max_restarts
+        self.max_failures, self.backoff, self.max_backoff = max_failures, backoff, max_backoff
         self.restarts = 0
         self.dropped_episodes = 0
+        self.nonfinite = 0  # observations with a NaN or inf
+        self._failures = [0] * len(makers)  # consecutive failures per env
+        self._healthy = [0] * len(makers)   # steps per env since its last failure
         self.steps = 0  # vector steps taken
         self._reseed: dict[int, int] = {}  # env index -> seed for its next reset
         self.envs = []
@@ -239,12 +272,14 @@ class Driver:
 
     def stats(self) -> dict[str, float]:
         return {"driver/env_restarts": float(self.restarts),
-                "driver/dropped_episodes": float(self.dropped_episodes)}
+                "driver/dropped_episodes": float(self.dropped_episodes),
+                "driver/nonfinite_obs": float(self.nonfinite)}
 
     def state_dict(self) -> dict[str, Any]:
         """Counters and the policy's per-env state (tensors, tuples, dicts: fits weights_only loading)."""
         return {"steps": self.steps, "restarts": self.restarts, "envs": len(self.envs),
-                "dropped_episodes": self.dropped_episodes, "policy_state": self.state}
+                "dropped_episodes": self.dropped_episodes, "nonfinite": self.nonfinite,
+                "policy_state": self.state}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restores the counters and the policy state; every env then starts a freshly seeded episode.
@@ -253,6 +288,7 @@ class Driver:
         """
         self.steps, self.restarts = int(state["steps"]), int(state["restarts"])
         self.dropped_episodes = int(state["dropped_episodes"])
+        self.nonfinite = int(state.get("nonfinite", 0))  # absent in checkpoints of earlier versions
         self.state = state["policy_state"] if int(state["envs"]) == len(self.envs) else None
         self._obs = None
         self._reseed = {i: int(np.random.SeedSequence([self.seed, i, self.restarts, self.steps])
@@ -275,7 +311,7 @@ class Driver:
             needs_reset = [bool(last) for last in self._obs["is_last"]]
             actions, self.state = policy(self._obs, self.state)
             actions = np.asarray(actions, np.float32)
-        crashed = set()
+        failed: dict[int, Exception] = {}
         for i, env in enumerate(self.envs):
             try:
                 if needs_reset[i]:
@@ -283,23 +319,21 @@ class Driver:
                 else:
                     env.send("step", self.act_space.to_env(actions[i]))
             except EnvCrashed as error:
-                self._restart(i, error)
-                crashed.add(i)
+                failed[i] = error
         transitions = []
         for i in range(n):
             transition = None
-            if i not in crashed:
+            if i not in failed:
                 try:
-                    transition = self.envs[i].receive()
-                except EnvCrashed as error:
-                    self._restart(i, error)
-            if transition is None:  # a fresh worker: start a new episode
+                    transition = self._checked(i, self.envs[i].receive())
+                except (EnvCrashed, NonFiniteObservation) as error:
+                    failed[i] = error
+            if transition is None:  # a new episode after the failure
                 needs_reset[i] = True
-                try:
-                    self.envs[i].send("reset")
-                    transition = self.envs[i].receive()
-                except EnvCrashed as error:
-                    raise RuntimeError(f"env {i} crashed again right after a restart: {error}") from None
+                transition = self._recover(i, failed[i])
+            self._healthy[i] = 0 if i in failed else self._healthy[i] + 1
+            if transition["is_last"] or self._healthy[i] >= HEALTHY_STEPS:
+                self._failures[i] = 0
             transition["action"] = np.zeros(self.act_space.shape, np.float32) if needs_reset[i] \
                 else actions[i]
             transitions.append(transition)
@@ -311,16 +345,64 @@ class Driver:
         self.steps += 1
         return int(sum(bool(t["is_last"]) for t in transitions))
 
-    def _restart(self, index: int, error: Exception) -> None:
-        if not (self.parallel and self.restart) or self.restarts >= self.max_restarts:
-            raise RuntimeError(f"env {index} crashed and restarts are off or exhausted: {error}")
-        print(f"[driver] env {index} crashed ({str(error).strip().splitlines()[-1]}); restarting it")
-        self.envs[index].kill()
-        self.restarts += 1
+    def _checked(self, index: int, transition: Transition) -> Transition:
+        """The transition, or NonFiniteObservation naming its keys with a NaN or inf."""
+        bad = nonfinite_keys(transition)
+        if bad:
+            self.nonfinite += 1
+            raise NonFiniteObservation(f"returned non-finite values in {', '.join(map(repr, bad))}")
+        return transition
+
+    def _recover(self, index: int, error: Exception) -> Transition:
+        """The first transition of a new episode of env `index` after `error`.
+
+        A crashed worker is restarted (after the backoff), an env that returned a NaN or inf is
+        reset; each failure counts, and one that may not be retried raises EnvFailed.
+        """
         if self._obs is not None and not self._obs["is_last"][index]:
             self.dropped_episodes += 1
+        while True:
+            self._count_failure(index, error)
+            try:
+                if isinstance(error, EnvCrashed):
+                    self._restart(index)
+                self.envs[index].send("reset")
+                return self._checked(index, self.envs[index].receive())
+            except (EnvCrashed, NonFiniteObservation) as again:
+                error = again
+
+    def _count_failure(self, index: int, error: Exception) -> None:
+        """Reports a failure of env `index`; raises EnvFailed when it may not be retried."""
+        self._failures[index] += 1
+        failures = self._failures[index]
+        reason = str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
+        if isinstance(error, EnvCrashed) and not (self.parallel and self.restart):
+            why = "env.parallel is none" if not self.parallel else "restarts are off (env.restart false)"
+            raise EnvFailed(f"env {index} crashed and {why}, so it is not restarted: {reason}")
+        if failures >= self.max_failures:
+            raise EnvFailed(f"env {index} failed {failures} times in a row without finishing an episode "
+                            f"(last: {reason}); check the env")
+        count = f"failure {failures} in a row; stopping at {self.max_failures}"
+        if isinstance(error, EnvCrashed):
+            say(f"[driver] env {index} crashed ({reason}); restarting it ({count})")
+        else:
+            say(f"[driver] env {index} {reason}; dropping its episode and resetting it ({count})")
+
+    def _restart(self, index: int) -> None:
+        """Replaces the worker of env `index`, after the backoff of its consecutive failures."""
+        delay = self.restart_delay(self._failures[index])
+        if delay:
+            time.sleep(delay)
+        self.envs[index].kill()
+        self.restarts += 1
         self._reseed.pop(index, None)  # the fresh worker has a seed of its own
         self.envs[index] = self._start(index)
+
+    def restart_delay(self, failures: int) -> float:
+        """Seconds before the restart after `failures` consecutive failures: 0, b, 2b, 4b, ... (capped)."""
+        if failures < 2:
+            return 0.0
+        return min(self.backoff * 2.0 ** (failures - 2), self.max_backoff)
 
     def close(self) -> None:
         for env in self.envs:
