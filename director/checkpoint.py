@@ -126,6 +126,11 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[written:]
 
 
+def storage_error(error: OSError, what: str) -> StorageError:
+    """StorageError('<what>: <reason>') for an OSError of a write, e.g. 'cannot write X: the disk is full'."""
+    return StorageError(error.errno, f"{what}: {_reason(error)}")
+
+
 def _reason(error: OSError) -> str:
     if error.errno == errno.ENOSPC:
         return "the disk is full"

@@ -13,17 +13,19 @@ skips steps.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import pathlib
 import sys
+import threading
 import time
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable
+from director.checkpoint import append_bytes, atomic_write_bytes, check_writable, storage_error
 from director.console import say
 
 
@@ -143,18 +145,20 @@ class JSONLOutput:
 
 
 class TensorBoardOutput:
+    """TensorBoard event files; any OSError of the event writer (a full disk) is a StorageError."""
+
     def __init__(self, logdir: pathlib.Path, purge_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
-        try:
+        _quiet_event_writer_threads()
+        self.logdir = logdir
+        with self._storage():
             self.writer = SummaryWriter(str(logdir), max_queue=1000, flush_secs=30, purge_step=purge_step)
-        except OSError as error:
-            raise StorageError(error.errno, f"cannot write TensorBoard events to {logdir}: "
-                               f"{error.strerror}") from error
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
-        for key, value in scalars.items():
-            if math.isfinite(value):
-                self.writer.add_scalar(key, value, step)
+        with self._storage():
+            for key, value in scalars.items():
+                if math.isfinite(value):
+                    self.writer.add_scalar(key, value, step)
 
     def video(self, step: int, name: str, frames: np.ndarray, fps: int = 20) -> None:
         # add_video needs moviepy 1.x and silently writes nothing with 2.x, so
@@ -163,17 +167,47 @@ class TensorBoardOutput:
         frames = to_uint8(frames)
         image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
                               encoded_image_string=encode_gif(frames, fps))
-        self.writer._get_file_writer().add_summary(
-            Summary(value=[Summary.Value(tag=name, image=image)]), step)
+        with self._storage():
+            self.writer._get_file_writer().add_summary(
+                Summary(value=[Summary.Value(tag=name, image=image)]), step)
 
     def image(self, step: int, name: str, image: np.ndarray) -> None:
-        self.writer.add_image(name, to_uint8(image), step, dataformats="HWC")
+        with self._storage():
+            self.writer.add_image(name, to_uint8(image), step, dataformats="HWC")
 
     def flush(self) -> None:
-        self.writer.flush()
+        with self._storage():
+            self.writer.flush()
 
     def close(self) -> None:
-        self.writer.close()
+        with self._storage():
+            self.writer.close()
+
+    @contextlib.contextmanager
+    def _storage(self):
+        try:
+            yield
+        except OSError as error:
+            raise storage_error(error, f"cannot write TensorBoard events to {self.logdir}") from error
+
+
+def _quiet_event_writer_threads() -> None:
+    """Keeps the traceback of TensorBoard's writer thread off stderr when a write fails (once per process).
+
+    The thread stores its error, which the writer raises again in the calling thread, where
+    `TensorBoardOutput` turns it into a StorageError; the thread's own traceback is noise.
+    """
+    from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
+    previous = threading.excepthook
+    if getattr(previous, "quiet_event_writers", False):
+        return
+
+    def hook(args):
+        if isinstance(args.thread, _AsyncWriterThread) and isinstance(args.exc_value, OSError):
+            return
+        previous(args)
+    hook.quiet_event_writers = True
+    threading.excepthook = hook
 
 
 class Logger:
