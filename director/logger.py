@@ -124,23 +124,20 @@ class JSONLOutput:
         append_bytes(self.path, (json.dumps(record, allow_nan=False) + "\n").encode())
 
     def truncate_after(self, step: int) -> int:
-        """Drops records with step > `step` (after resuming from a checkpoint); returns how many."""
+        """Drops records with step > `step` (after resuming from a checkpoint) and lines that are not
+        records (cut by a crash, or damaged); returns how many lines were dropped."""
         if not self.path.exists():
             return 0
-        text = self.path.read_text()
+        data = self.path.read_bytes()
         kept, dropped = [], 0
-        for line in text.splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                dropped += 1  # a line cut by a crash
-                continue
-            if record.get("step", 0) > step:
+        for line in data.splitlines():
+            record = parse_record(line)
+            if record is None or record["step"] > step:
                 dropped += 1
             else:
                 kept.append(line)
-        if dropped or (text and not text.endswith("\n")):  # never append onto a cut line
-            atomic_write_bytes(self.path, "".join(line + "\n" for line in kept).encode())
+        if dropped or (data and not data.endswith(b"\n")):  # never append onto a cut line
+            atomic_write_bytes(self.path, b"".join(line + b"\n" for line in kept))
         return dropped
 
 
@@ -277,15 +274,31 @@ class Logger:
             self.tensorboard.close()
 
 
-def read_metrics(path: str | pathlib.Path) -> list[dict]:
-    """All records of a metrics.jsonl (skipping a line a crash cut short)."""
-    records = []
-    for line in pathlib.Path(path).read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return records
+def parse_record(line: bytes) -> dict | None:
+    """One metrics.jsonl line as a record, or None for a line that is not one: cut short, not
+    UTF-8, not a JSON object, or without a finite numeric `step`."""
+    try:
+        record = json.loads(line.decode("utf-8"))
+    except ValueError:  # UnicodeDecodeError and JSONDecodeError
+        return None
+    if not isinstance(record, dict):
+        return None
+    step = record.get("step")
+    if isinstance(step, bool) or not isinstance(step, (int, float)) or not math.isfinite(step):
+        return None
+    return record
+
+
+def read_metrics(path: str | pathlib.Path) -> tuple[list[dict], int]:
+    """(records, number of lines skipped) of a metrics.jsonl; see `parse_record` for what is skipped."""
+    records, skipped = [], 0
+    for line in pathlib.Path(path).read_bytes().splitlines():
+        record = parse_record(line)
+        if record is None:
+            skipped += line.strip() != b""
+        else:
+            records.append(record)
+    return records, skipped
 
 
 def encode_png(image: np.ndarray) -> bytes:

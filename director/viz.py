@@ -55,13 +55,17 @@ class Run:
 
     def curve(self, metric: str) -> tuple[np.ndarray, np.ndarray]:
         """(steps [K], values [K]) of the records that hold a finite value of `metric`."""
-        points = [(r["step"], r[metric]) for r in self.records
-                  if isinstance(r.get(metric), (int, float)) and np.isfinite(r[metric])]
+        points = [(r["step"], r[metric]) for r in self.records if _is_number(r.get(metric))]
         steps, values = zip(*points) if points else ((), ())
         return np.asarray(steps, np.float64), np.asarray(values, np.float64)
 
     def metrics(self) -> list[str]:
         return sorted({k for r in self.records for k in r if k != "step"})
+
+
+def _is_number(value) -> bool:
+    """A finite int or float (not a bool, a string or null)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
 
 
 def load_run(logdir: str | pathlib.Path) -> Run:
@@ -72,7 +76,10 @@ def load_run(logdir: str | pathlib.Path) -> Run:
         raise FileNotFoundError(f"{path} does not exist; is {logdir} a director logdir?")
     config_path = logdir / "config.yaml"
     config = flatten(load_yaml(config_path)) if config_path.exists() else None
-    return Run(logdir, config, read_metrics(path))
+    records, skipped = read_metrics(path)
+    if skipped:
+        print(f"[viz] {path}: skipped {skipped} line(s) that are not metric records")
+    return Run(logdir, config, records)
 
 
 def group_runs(runs: list[Run]) -> list[list[Run]]:
