@@ -10,6 +10,7 @@ import torch
 from director import config as cfg
 from director.actor_critic import VFunction
 from director.agent import make_agent
+from director.checkpoint import nonfinite_entries
 from director.normalize import Normalize
 from director.optim import AutoAdapt
 from director.run.driver import ActionSpace
@@ -101,17 +102,6 @@ def _batch(agent, seed=0, b=2, t=8):
     return batch
 
 
-def _nonfinite(state, prefix=""):
-    """Dotted names of the floating tensors in a nested state with a non-finite element."""
-    if isinstance(state, dict):
-        return [n for k, v in state.items() for n in _nonfinite(v, f"{prefix}{k}.")]
-    if isinstance(state, (list, tuple)):
-        return [n for i, v in enumerate(state) for n in _nonfinite(v, f"{prefix}{i}.")]
-    if torch.is_tensor(state) and state.is_floating_point() and not torch.isfinite(state).all():
-        return [prefix.rstrip(".")]
-    return []
-
-
 def _copy(state):
     if isinstance(state, dict):
         return {k: _copy(v) for k, v in state.items()}
@@ -129,12 +119,12 @@ def test_a_nan_in_one_observation_leaves_every_state_finite(name):
     bad["vector"][1, 3, 0] = np.nan
     agent.train(bad)
     after = agent.state_dict()
-    assert _nonfinite(after) == []
+    assert nonfinite_entries(after) == []
     # Every optimiser skipped: the NaN reaches each loss through the posterior states. Nothing
     # moved but the step counters of the slow critics.
     assert all(opt.skipped == 1 for opt in agent.optimizers().values())
     moved = [k for k, v in after["modules"].items() if not torch.equal(v, before["modules"][k])]
     assert all(k.endswith(".updates") for k in moved), moved
     agent.train(_batch(agent, seed=3))
-    assert _nonfinite(agent.state_dict()) == []
+    assert nonfinite_entries(agent.state_dict()) == []
     assert all(opt.skipped == 0 for opt in agent.optimizers().values())
