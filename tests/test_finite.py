@@ -9,11 +9,11 @@ import torch
 
 from director import config as cfg
 from director.actor_critic import VFunction
-from director.agent import make_agent
 from director.checkpoint import nonfinite_entries
 from director.normalize import Normalize
 from director.optim import AutoAdapt
-from director.run.driver import ActionSpace
+from director.run.build import make_agent
+from director.spaces import ActionSpace
 
 
 def _state(module):
@@ -64,13 +64,13 @@ def test_autoadapt_keeps_its_scale_on_a_nonfinite_regulariser(impl, bad):
 def test_slow_critic_is_not_copied_from_a_nonfinite_critic():
     config = cfg.build(["pinpad", "debug"], {"agent": "dreamer"})
     critic = VFunction("extr", 4, ["deter"], config)
-    critic.updates.fill_(critic.slow_every)  # a copy is due
+    critic.updates = critic.slow_every  # a copy is due
     with torch.no_grad():
         next(critic.net.parameters())[0].fill_(float("nan"))
     target = [p.clone() for p in critic.target_net.parameters()]
     assert critic._update_slow() is False
     assert all(torch.equal(a, b) for a, b in zip(target, critic.target_net.parameters()))
-    assert critic.slow_skipped == 1 and critic.updates.item() == critic.slow_every  # still due
+    assert critic.slow_skipped == 1 and critic.updates == critic.slow_every  # still due
     with torch.no_grad():
         next(critic.net.parameters())[0].fill_(0.5)
     assert critic._update_slow() is True
@@ -85,7 +85,7 @@ def _agent(name):
     torch.manual_seed(0)
     keys = {"encoder.mlp_keys": "vector", "decoder.mlp_keys": "vector"}
     config = cfg.build(["pinpad", "debug"], {"agent": name, **keys})
-    return make_agent(config, OBS_SPACE, ActionSpace(gym.spaces.Discrete(4)))
+    return make_agent(config, OBS_SPACE, ActionSpace(gym.spaces.Discrete(4)), torch.device("cpu"))
 
 
 def _batch(agent, seed=0, b=2, t=8):
@@ -113,18 +113,18 @@ def _copy(state):
 @pytest.mark.parametrize("name", ["dreamer", "director"])
 def test_a_nan_in_one_observation_leaves_every_state_finite(name):
     agent = _agent(name)
-    agent.train(_batch(agent, seed=1))
+    agent.update(_batch(agent, seed=1))
     before = _copy(agent.state_dict())
     bad = _batch(agent, seed=2)
     bad["vector"][1, 3, 0] = np.nan
-    agent.train(bad)
+    agent.update(bad)
     after = agent.state_dict()
     assert nonfinite_entries(after) == []
     # Every optimiser skipped: the NaN reaches each loss through the posterior states. Nothing
-    # moved but the step counters of the slow critics.
+    # moved but the slow critics' update counters (their modules' extra state).
     assert all(opt.skipped == 1 for opt in agent.optimizers().values())
     moved = [k for k, v in after["modules"].items() if not torch.equal(v, before["modules"][k])]
-    assert all(k.endswith(".updates") for k in moved), moved
-    agent.train(_batch(agent, seed=3))
+    assert moved and all(k.endswith("._extra_state") for k in moved), moved
+    agent.update(_batch(agent, seed=3))
     assert nonfinite_entries(agent.state_dict()) == []
     assert all(opt.skipped == 0 for opt in agent.optimizers().values())
