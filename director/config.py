@@ -16,7 +16,10 @@ so a test can tell which keys a code path uses.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
+import functools
+import math
 import pathlib
 import re
 import warnings
@@ -55,17 +58,30 @@ class ConfigError(ValueError):
 
 
 def load_yaml(path: str | pathlib.Path) -> dict:
-    """Reads a YAML mapping with the safe loader."""
-    with open(path) as file:
-        data = yaml.safe_load(file)
+    """Reads a YAML mapping with the safe loader; a file that is not one raises ConfigError."""
+    try:
+        with open(path, encoding="utf-8") as file:
+            data = yaml.safe_load(file)
+    except yaml.YAMLError as error:
+        where = getattr(error, "problem_mark", None)
+        at = f" at line {where.line + 1}, column {where.column + 1}" if where is not None else ""
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise ConfigError(f"{path} is not valid YAML{at}: {problem}") from None
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{path} is not UTF-8 text ({error.reason} at byte {error.start})") from None
+    except OSError as error:
+        raise ConfigError(f"cannot read {path}: {error.strerror or error}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path} does not hold a mapping of config values")
     return data
 
 
 def presets(path: str | pathlib.Path = PRESETS_FILE) -> dict[str, dict]:
-    """All blocks of the presets file, `defaults` included."""
+    """All blocks of the presets file, `defaults` and `ranges` included."""
     return load_yaml(path)
+
+
+NOT_PRESETS = ("defaults", "ranges")  # blocks of configs.yaml that `--configs` cannot name
 
 
 def flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
@@ -304,8 +320,8 @@ def build(names: Iterable[str] = (), overrides: Mapping | None = None) -> Config
     blocks = presets()
     config = Config(blocks["defaults"])
     for name in names:
-        if name not in blocks or name == "defaults":
-            known = ", ".join(k for k in blocks if k != "defaults")
+        if name not in blocks or name in NOT_PRESETS:
+            known = ", ".join(k for k in blocks if k not in NOT_PRESETS)
             raise ConfigError(f"unknown preset '{name}'; known: {known}")
         config = config.update(blocks[name], source=f"preset '{name}'")
     if overrides:
@@ -330,7 +346,76 @@ def check_values(config: Config) -> None:
     need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")
     need(config.transform_rewards in REWARD_TRANSFORMS, "transform_rewards", ", ".join(REWARD_TRANSFORMS))
     need(not config.compile, "compile", "false (torch.compile is not implemented yet)")
+    check_ranges(config)
     find_suite(config.task)  # raises with the known tasks
+
+
+@dataclasses.dataclass(frozen=True)
+class Interval:
+    """An interval as written in the `ranges` block: '[1, inf)', '(0, 1]', '(-inf, inf)'."""
+
+    low: float
+    high: float
+    closed_low: bool
+    closed_high: bool
+    text: str
+
+    SYNTAX = re.compile(r"([\[(])\s*([^,\s]+)\s*,\s*([^,\s]+)\s*([\])])")
+
+    @classmethod
+    def parse(cls, text: str) -> Interval:
+        match = cls.SYNTAX.fullmatch(text.strip())
+        try:
+            low, high = float(match.group(2)), float(match.group(3))
+        except (AttributeError, ValueError):
+            raise ConfigError(f"range {text!r} is not written like '[1, inf)' or '(0, 1]'") from None
+        return cls(low, high, match.group(1) == "[", match.group(4) == "]", text.strip())
+
+    def __contains__(self, value: float) -> bool:
+        """Whether `value` lies in the interval; inf and NaN never do."""
+        if not math.isfinite(value):
+            return False
+        above = value >= self.low if self.closed_low else value > self.low
+        below = value <= self.high if self.closed_high else value < self.high
+        return above and below
+
+
+@functools.cache
+def ranges() -> dict[str, Interval]:
+    """{key or pattern: Interval} from the `ranges` block of configs.yaml, in its order."""
+    return {key: Interval.parse(str(text)) for key, text in presets()["ranges"].items()}
+
+
+def range_of(key: str) -> Interval | None:
+    """The declared range of a dotted key: its own entry, else the first pattern that matches it."""
+    declared = ranges()
+    if key in declared:
+        return declared[key]
+    return next((interval for pattern, interval in declared.items() if re.fullmatch(pattern, key)), None)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def numeric_keys(config: Config) -> list[str]:
+    """The keys whose values are numbers or non-empty lists of numbers."""
+    return [key for key, value in config.flat.items()
+            if _is_number(value) or (isinstance(value, list) and value and all(map(_is_number, value)))]
+
+
+def check_ranges(config: Config) -> None:
+    """Raises ConfigError naming the first numeric value outside its declared range (or not finite)."""
+    for key in numeric_keys(config):
+        value = config.flat[key]
+        interval = range_of(key) or Interval.parse("(-inf, inf)")  # undeclared: at least finite
+        items = value if isinstance(value, list) else [value]
+        if all(item in interval for item in items):
+            continue
+        integer = isinstance(items[0], int)  # values have their default's type
+        kind = ("integers" if integer else "numbers") if isinstance(value, list) else \
+            ("an integer" if integer else "a number")
+        raise ConfigError(f"config value {key}={value!r} is out of range; accepted: {kind} in {interval.text}")
 
 
 def parse_value(text: str) -> Any:
@@ -347,6 +432,7 @@ def parse_overrides(argv: list[str], aliases: Mapping[str, str] | None = None
 
     Each `--key` takes the tokens up to the next `--key`; several tokens form a
     list. `aliases` maps short flags to config keys (e.g. steps -> train.steps).
+    A key given twice (also as an alias and as itself) is an error.
     """
     aliases = aliases or {}
     names: list[str] = []
@@ -355,12 +441,12 @@ def parse_overrides(argv: list[str], aliases: Mapping[str, str] | None = None
     values: dict[str, list[str]] = {}
     for token in argv:
         if token.startswith("--") and len(token) > 2:
-            key = token[2:]
-            if "=" in key:
-                key, value = key.split("=", 1)
-                values.setdefault(key, []).append(value)
-            else:
-                values.setdefault(key, [])
+            key, equals, value = token[2:].partition("=")
+            same = [k for k in values if aliases.get(k, k) == aliases.get(key, key)]
+            if same:
+                twice = f"--{key} is given twice" if same[0] == key else f"--{same[0]} and --{key} name one key"
+                raise ConfigError(f"{twice}; give each key once")
+            values[key] = [value] if equals else []
             continue
         if key is None:
             raise ConfigError(f"unexpected argument '{token}'; expected --key value")

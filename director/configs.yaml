@@ -117,6 +117,67 @@ defaults:
   manager_actent: 0.5
   manager_delta: false
 
+# Accepted values of every numeric key (each element, for lists): '[a, b]' includes its ends,
+# '(a, b)' excludes them, inf is unbounded, and a range with an open end at inf still refuses
+# inf and NaN. A key may be a regular expression over dotted paths; an exact key wins over a
+# pattern, and the first pattern that matches wins over later ones.
+ranges:
+  seed: '[0, inf)'
+  threads: '[0, inf)'            # 0: the default number of threads
+  batch_size: '[1, inf)'
+  env.amount: '[1, inf)'
+  env.repeat: '[1, inf)'
+  env.size: '[1, inf)'
+  env.camera: '[-1, inf)'        # -1: the suite's default camera
+  env.length: '[0, inf)'         # 0: the suite's own episode length
+  env.timeout: '(0, inf)'
+  env.weaker: '[0, inf)'
+  replay.size: '[1, inf)'
+  replay.chunk: '[2, inf)'
+  replay.prio_.*: '[0, inf)'
+  train.steps: '[1, inf)'
+  train.train_every: '[1, inf)'
+  train.train_steps: '[1, inf)'
+  train.train_fill: '[0, inf)'
+  train.eval_fill: '[0, inf)'    # 0: no eval replay
+  train.pretrain: '[0, inf)'
+  train.log_every: '[1, inf)'
+  train.save_every: '[1, inf)'
+  train.video_every: '[0, inf)'  # 0: no episode videos
+  train.report_every: '[0, inf)' # 0: with every log
+  train.keep_checkpoints: '[1, inf)'
+  train.max_nonfinite: '[1, inf)'
+  rssm.unimix: '[0, 1)'
+  rssm\..*: '[1, inf)'
+  .*\.cnn_depth: '[1, inf)'
+  .*\.cnn_kernels: '[1, inf)'
+  .*layers: '[0, inf)'
+  .*units: '[1, inf)'
+  .*\.outscale: '[0, inf)'
+  .*\.unimix: '[0, 1)'
+  loss_scales\..*: '[0, inf)'
+  .*_opt\.lr: '(0, inf)'
+  .*_opt\.eps: '(0, inf)'
+  .*_opt\.clip: '(0, inf)'
+  .*_opt\.wd: '[0, inf)'
+  (wmkl|actent|goal_beta)\.target: '(-inf, inf)'
+  (wmkl|actent|goal_beta)\.(scale|min|max|vel): '[0, inf)'
+  wmkl_balance: '[0, 1]'
+  actor\.(minstd|maxstd): '(0, inf)'
+  discount: '(0, 1]'
+  imag_discount: '(0, 1]'
+  imag_horizon: '[1, inf)'
+  return_lambda: '[0, 1]'
+  slow_target_update: '[1, inf)'
+  slow_target_fraction: '(0, 1]'
+  (adv|ret|score)norm\.decay: '[0, 1)'
+  (adv|ret|score)norm\.max: '(0, inf)'
+  (env|train)_skill_duration: '[1, inf)'
+  skill_shape: '[1, inf)'
+  (manager|worker)_rews\..*: '(-inf, inf)'
+  worker_report_horizon: '[1, inf)'
+  manager_actent: '(-inf, inf)'
+
 # ---------------------------------------------------------------------------
 # Sizes.
 
