@@ -7,7 +7,11 @@
     director envs  [REGEX]                                 list tasks and their spaces
 
 Every `--key value` of `train` is a config override (see director/configs.yaml);
-`--steps N` is short for `--train.steps N`.
+`--steps N` is short for `--train.steps N`; a key may be given once.
+
+An error the user can act on (a config value, a file, the device, a full disk, a
+logdir in use, an env that keeps failing) ends in one line `error: ...` on stderr
+and exit status 2; `--debug`, anywhere on the command line, shows its traceback.
 """
 
 from __future__ import annotations
@@ -16,9 +20,11 @@ import argparse
 import pathlib
 import re
 import sys
+import traceback
 
 from director import config as cfg
 from director.checkpoint import CheckpointError, StorageError
+from director.console import pipe_safe_streams, say
 
 DEFAULT_PRESETS = ("pinpad", "small")
 ALIASES = {"steps": "train.steps"}
@@ -54,10 +60,10 @@ def resolve_run(argv: list[str]) -> tuple[cfg.Config, pathlib.Path]:
 
 def cmd_train(argv: list[str]) -> int:
     config, logdir = resolve_run(argv)
-    config.save(logdir / "config.yaml")
-    from director.run.build import train
+    from director.run.build import resolve_device, train
+    resolve_device(config.device)  # before any work
     print(f"[train] agent {config.agent}, task {config.task}, logdir {logdir}")
-    train(config)
+    train(config)  # saves config.yaml once the run is built and its checkpoint loaded
     return 0
 
 
@@ -109,27 +115,42 @@ def cmd_bench(argv: list[str]) -> int:
 COMMANDS = {"train": cmd_train, "eval": cmd_eval, "viz": cmd_viz, "bench": cmd_bench, "envs": cmd_envs}
 
 
+def user_errors() -> tuple[type[Exception], ...]:
+    """The errors that end a command with one line and exit status 2."""
+    from director.envs import EnvError
+    from director.lock import LogdirLocked
+    from director.run.driver import EnvFailed
+    return cfg.ConfigError, EnvError, StorageError, CheckpointError, LogdirLocked, EnvFailed
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [arg for arg in argv if arg != "--debug"]
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         if argv and argv[0] not in ("-h", "--help"):
             print(f"unknown command '{argv[0]}'; known: {', '.join(COMMANDS)}", file=sys.stderr)
         print(__doc__.strip())
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
-    try:
-        return COMMANDS[argv[0]](argv[1:])
-    except (StorageError, CheckpointError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    except (cfg.ConfigError, ValueError) as error:
-        from director.envs import EnvError
-        if isinstance(error, (cfg.ConfigError, EnvError)):
-            print(f"error: {error}", file=sys.stderr)
+    with pipe_safe_streams():  # `director ... | head`: a reader that has gone stops nothing
+        try:
+            return COMMANDS[argv[0]](argv[1:])
+        except KeyboardInterrupt:
+            say("interrupted", file=sys.stderr)
+            return 130
+        except SystemExit as stop:  # RunFailed (its message and status), argparse's exits
+            from director.run.build import RunFailed
+            if not isinstance(stop, RunFailed):
+                raise
+            if debug and stop.__cause__ is not None:
+                traceback.print_exception(stop.__cause__)
+            say(stop.code, file=sys.stderr)
+            return stop.status
+        except user_errors() as error:
+            if debug:
+                traceback.print_exc()
+            say(f"error: {error}", file=sys.stderr)
             return 2
-        raise
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ import pathlib
 import sys
 import time
 
+from director.checkpoint import storage_error
+
 LOCK_NAME = ".lock"
 
 
@@ -43,12 +45,15 @@ class LogdirLock:
         return self._fd is not None
 
     def acquire(self) -> LogdirLock:
-        """Takes the lock or raises LogdirLocked at once (no waiting); OSError if the folder is unusable."""
+        """Takes the lock or raises LogdirLocked at once (no waiting); StorageError if the folder is unusable."""
         if self._fd is not None:
             return self
-        self._created_logdir = not self.logdir.exists()
-        self.logdir.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            self._created_logdir = not self.logdir.exists()
+            self.logdir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as error:  # a read-only folder, a name too long, a file in the way
+            raise storage_error(error, f"the logdir {self.logdir} is not writable") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as error:

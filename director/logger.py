@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from director.checkpoint import append_bytes, atomic_write_bytes, check_writable, storage_error
+from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable, storage_error
 from director.console import say
 
 
@@ -142,14 +142,24 @@ class JSONLOutput:
 
 
 class TensorBoardOutput:
-    """TensorBoard event files; any OSError of the event writer (a full disk) is a StorageError."""
+    """TensorBoard event files; any OSError of the event writer (a full disk) is a StorageError.
+
+    The event file is created at the first write, so an output that never writes leaves no file.
+    """
 
     def __init__(self, logdir: pathlib.Path, purge_step: int | None = None):
-        from torch.utils.tensorboard import SummaryWriter
-        _quiet_event_writer_threads()
-        self.logdir = logdir
-        with self._storage():
-            self.writer = SummaryWriter(str(logdir), max_queue=1000, flush_secs=30, purge_step=purge_step)
+        self.logdir, self.purge_step = logdir, purge_step
+        self._writer = None
+
+    @property
+    def writer(self):
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+            _quiet_event_writer_threads()
+            with self._storage():
+                self._writer = SummaryWriter(str(self.logdir), max_queue=1000, flush_secs=30,
+                                             purge_step=self.purge_step)
+        return self._writer
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
         with self._storage():
@@ -173,12 +183,14 @@ class TensorBoardOutput:
             self.writer.add_image(name, to_uint8(image), step, dataformats="HWC")
 
     def flush(self) -> None:
-        with self._storage():
-            self.writer.flush()
+        if self._writer is not None:
+            with self._storage():
+                self._writer.flush()
 
     def close(self) -> None:
-        with self._storage():
-            self.writer.close()
+        if self._writer is not None:
+            with self._storage():
+                self._writer.close()
 
     @contextlib.contextmanager
     def _storage(self):
@@ -269,9 +281,14 @@ class Logger:
         if self.tensorboard:
             self.tensorboard.flush()
 
-    def close(self) -> None:
+    def close(self, quiet: bool = False) -> None:
+        """Closes the event file; `quiet` drops a StorageError (while another error is reported)."""
         if self.tensorboard:
-            self.tensorboard.close()
+            try:
+                self.tensorboard.close()
+            except StorageError:
+                if not quiet:
+                    raise
 
 
 def parse_record(line: bytes) -> dict | None:

@@ -435,8 +435,8 @@ def full_disk_after(monkeypatch, allowed: int):
     return calls
 
 
-@pytest.mark.parametrize("allowed, failing", [(0, "eval_replay/"), (2, "metrics.jsonl"), (5, "/replay/"),
-                                              (8, "checkpoints/ckpt_")])
+@pytest.mark.parametrize("allowed, failing", [(0, "config.yaml"), (1, "eval_replay/"), (3, "metrics.jsonl"),
+                                              (6, "/replay/"), (9, "checkpoints/ckpt_")])
 def test_full_disk_fails_cleanly_and_leaves_no_partial_file(tmp_path, monkeypatch, allowed, failing):
     from director.run.build import RunFailed, train
     logdir = tmp_path / "run"

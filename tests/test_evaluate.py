@@ -104,13 +104,13 @@ def test_director_eval_video_shows_the_goal_next_to_the_frame(tmp_path):
 
 
 def test_eval_without_a_checkpoint_fails_with_a_message(tmp_path, capsys):
-    assert cli.main(["eval", "--logdir", str(tmp_path)]) == 1
+    assert cli.main(["eval", "--logdir", str(tmp_path)]) == 2
     assert f"error: no checkpoint in {tmp_path / 'checkpoints'}" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_eval_on_an_unavailable_device_fails_with_a_message(random_run, capsys):
-    assert cli.main(["eval", "--logdir", str(random_run), "--device", "cuda"]) == 1
+    assert cli.main(["eval", "--logdir", str(random_run), "--device", "cuda"]) == 2
     assert "CUDA is not available" in capsys.readouterr().err
 
 
@@ -129,7 +129,7 @@ def test_eval_falls_back_past_an_unusable_checkpoint_and_renames_it(dreamer_run,
 
 def test_eval_into_a_locked_logdir_fails_at_once_and_out_elsewhere_works(random_run, tmp_path, capsys):
     with LogdirLock(random_run, "train"):
-        assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "1"]) == 1
+        assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "1"]) == 2
         err = capsys.readouterr().err
         assert f"in use by process {os.getpid()}" in err and "--out DIR" in err
         out = tmp_path / "elsewhere"

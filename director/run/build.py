@@ -17,10 +17,11 @@ from director import config as cfg
 from director.agent import Agent, RandomAgent
 from director.envs import episode_metrics, make_env, maker_options
 from director.hardware import keep_freed_memory
+from director.lock import LogdirLock, LogdirLocked
 from director.logger import Logger
 from director.replay import Replay
 from director.run.control import Settings
-from director.run.driver import Driver
+from director.run.driver import Driver, EnvFailed
 from director.run.episodes import EpisodeStats
 from director.run.learner import TrainingDiverged
 from director.run.train import Trainer
@@ -30,20 +31,28 @@ DRIVER_OPTIONS = ("amount", "parallel", "restart", "timeout")  # env keys for th
 
 
 class RunFailed(SystemExit):
-    """A run stopped for a reason the user has to act on (diverged, disk full, bad checkpoint).
+    """A run stopped for a reason the user has to act on (diverged, disk full, bad checkpoint, env failed).
 
-    A SystemExit whose code is the message: `director train` prints it to stderr and
-    exits with status 1, without a traceback. The original error is its `__cause__`.
+    A SystemExit whose code is the message: `director train` prints it to stderr and exits with
+    `status` without a traceback: 2 when the user can remove the cause (the disk, the checkpoints,
+    the env, the logdir in use), 1 when training diverged. The original error is its `__cause__`.
     """
+
+    def __init__(self, message: str, status: int = 2):
+        super().__init__(message)
+        self.status = status
 
 
 def resolve_device(name: str) -> torch.device:
-    """'auto' -> cuda when available, else cpu; a CUDA request without CUDA fails."""
+    """'auto' -> cuda when available, else cpu; a CUDA request without CUDA is a ConfigError."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"device '{name}' requested but CUDA is not available")
-    return torch.device(name)
+        raise cfg.ConfigError(f"device '{name}' requested but CUDA is not available; use --device cpu or auto")
+    try:
+        return torch.device(name)
+    except RuntimeError as error:  # a name torch does not know
+        raise cfg.ConfigError(f"device '{name}': {error}; accepted: auto, cpu, cuda, cuda:N") from None
 
 
 def setup_torch(config) -> torch.device:
@@ -122,25 +131,40 @@ def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, 
 
 
 def train(config) -> None:
-    """Trains (or resumes) the run in `config.logdir`.
+    """Trains (or resumes) the run in `config.logdir`, holding the logdir's lock (director/lock.py).
 
-    Raises RunFailed (message, exit status 1, no traceback) when training diverged,
-    the logdir cannot be written (full disk, permissions) or a checkpoint does not fit.
+    Order: device, lock, the driver, replays, agent and checkpoint are built and loaded, and only
+    then is `config.yaml` written (atomically) and the run started; a start that fails on the way
+    leaves the logdir as it was, apart from its lock file (and a fresh logdir is removed again).
+    Raises RunFailed (message and exit status, no traceback) when training diverged, the logdir
+    is in use or cannot be written (full disk, permissions), no checkpoint can be used, or an env
+    failed for good (after a checkpoint once training began).
     """
     logdir = pathlib.Path(config.logdir)
     try:
         device = setup_torch(config)
-        logger = Logger(logdir, total_steps=config.train.steps)
-        try:
-            removed = ckpt.remove_partial_writes(logdir)
-            if removed:
-                print(f"[train] removed {len(removed)} partial file(s) that an interrupted write left behind")
-            driver = make_driver(config)
-            try:
-                build_trainer(config, logdir, logger, driver, device).run()
-            finally:
-                driver.close()
-        finally:
-            logger.close()
-    except (TrainingDiverged, ckpt.StorageError, ckpt.CheckpointError) as error:
+        with LogdirLock(logdir, "train"):
+            _train(config, logdir, device)
+    except TrainingDiverged as error:
+        raise RunFailed(f"error: {error}", status=1) from error
+    except (ckpt.StorageError, ckpt.CheckpointError, EnvFailed, LogdirLocked) as error:
         raise RunFailed(f"error: {error}") from error
+
+
+def _train(config, logdir: pathlib.Path, device: torch.device) -> None:
+    logger = Logger(logdir, total_steps=config.train.steps)  # writes nothing before the first log
+    driver = make_driver(config)
+    try:
+        trainer = build_trainer(config, logdir, logger, driver, device)
+        trainer.restore()
+        config.save(logdir / "config.yaml")
+        removed = ckpt.remove_partial_writes(logdir)
+        if removed:
+            print(f"[train] removed {len(removed)} partial file(s) that an interrupted write left behind")
+        trainer.run()
+    except BaseException:
+        driver.close()
+        logger.close(quiet=True)  # the error that stopped the run is the one to report
+        raise
+    driver.close()
+    logger.close()

@@ -9,6 +9,8 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from director.console import say
+
 
 @dataclasses.dataclass
 class Settings:
@@ -104,12 +106,11 @@ class StopSignals:
         else:  # a checkpoint now would make the resumed run skip the rest of the prefill
             message = (f"stopped by {self.name} at step {step:,} while prefilling, before the first "
                        f"checkpoint; the same command starts again")
-        print(f"[train] {message}", flush=True)
+        say(f"[train] {message}")  # also when stdout is a closed pipe: the checkpoint is saved
         raise Interrupted(message)
 
     def _handle(self, number: int, frame) -> None:
         if self.signal is not None:
             raise KeyboardInterrupt
         self.signal = number
-        print(f"\n[train] {signal.Signals(number).name}: stopping after this step (Ctrl-C again: at once)",
-              flush=True)
+        say(f"\n[train] {signal.Signals(number).name}: stopping after this step (Ctrl-C again: at once)")

@@ -170,10 +170,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     Writing into the logdir (the default `--out`) takes the logdir's lock, so it fails at once
     while a trainer runs there; an `--out` elsewhere reads the run without the lock.
     """
-    try:
-        device = resolve_device(args.device)
-    except RuntimeError as error:  # no CUDA, or a name torch does not know
-        raise cfg.ConfigError(f"--device {args.device}: {error}; accepted: auto, cpu, cuda, cuda:N") from None
+    device = resolve_device(args.device)  # ConfigError without CUDA, or for a name torch does not know
     logdir = args.logdir
     out = args.out or logdir / "eval"
     writes_logdir = out.resolve().is_relative_to(logdir.resolve())
@@ -234,11 +231,6 @@ def _evaluate(args: argparse.Namespace, device: torch.device, out: pathlib.Path,
 
 
 def main(argv: list[str] | None = None) -> int:
-    from director.envs import EnvError
-    args = parse_args(list(sys.argv[1:] if argv is None else argv))
-    try:
-        evaluate(args)
-    except (ckpt.CheckpointError, ckpt.StorageError, cfg.ConfigError, EnvError, LogdirLocked) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+    """`director eval`; errors propagate to director.cli, which ends a user's error in one line."""
+    evaluate(parse_args(list(sys.argv[1:] if argv is None else argv)))
     return 0

@@ -39,6 +39,11 @@ class Learner:
             self.nonfinite_updates += 1
         return metrics
 
+    def forget_skips(self) -> None:
+        """Starts every optimiser's count of consecutive skipped updates afresh (after a restore)."""
+        for opt in self.optimizers.values():
+            opt.skipped = 0
+
     def diverged(self) -> str | None:
         """The module whose loss was non-finite `max_nonfinite` times in a row, if any."""
         return next((name for name, opt in self.optimizers.items() if opt.skipped >= self.max_nonfinite), None)

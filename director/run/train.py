@@ -26,7 +26,7 @@ from director.agent import Agent
 from director.logger import Logger
 from director.replay import Replay
 from director.run.control import Clocks, Settings, StopSignals
-from director.run.driver import Driver
+from director.run.driver import Driver, EnvFailed
 from director.run.episodes import EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
 from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep
@@ -57,6 +57,7 @@ class Trainer:
         self.videos = VideoRecorder(s.log_keys_video)
         self.pending = PendingMetrics()
         self.phase: Phase | None = None
+        self.restored: pathlib.Path | bool | None = None  # the checkpoint restored, False: none, None: not yet
         self._timer = (time.time(), 0)
         self._record = [self._count, replay.add, self._add_episode]  # per transition while the replay fills
         self._periodic = [self._video_if_due, self._log_if_due]
@@ -73,9 +74,14 @@ class Trainer:
 
     # --- the phases ---------------------------------------------------------
     def run(self) -> None:
-        """Prefills, trains to `settings.steps` and saves; on SIGINT/SIGTERM saves and raises Interrupted."""
+        """Prefills, trains to `settings.steps` and saves; on SIGINT/SIGTERM saves and raises Interrupted.
+
+        Restores the newest usable checkpoint first, unless `restore()` was called already.
+        An env that fails for good (EnvFailed) stops the run with a checkpoint once training began.
+        """
         with StopSignals() as self._stop:
-            resumed = self.restore()
+            resumed = self.restore() if self.restored is None else bool(self.restored)
+            self._resume_logs()
             print(f"[train] replay holds {self.replay.episodes} episodes, {self.replay.steps:,} steps")
             self._eval_prefill()
             if not resumed or self.replay.episodes == 0:
@@ -132,9 +138,19 @@ class Trainer:
 
         while not phase.done():
             self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None)
-            self.driver.step(act)
+            try:
+                self.driver.step(act)
+            except EnvFailed as error:
+                raise self._env_failed(error, phase) from error
             for hook in phase.after_step:
                 hook()
+
+    def _env_failed(self, error: EnvFailed, phase: Phase) -> EnvFailed:
+        """The error to stop with after an env failed for good: with a checkpoint once training began."""
+        if phase.training:
+            return EnvFailed(f"{error}; stopped at step {self.step:,} with a checkpoint in {self._save_and_flush()}; "
+                             f"the same command continues")
+        return EnvFailed(f"{error}; stopped at step {self.step:,} while prefilling, before the first checkpoint")
 
     # --- per env transition -------------------------------------------------
     def _count(self, transition: dict, worker: int) -> None:
@@ -202,18 +218,23 @@ class Trainer:
         return path
 
     def restore(self) -> bool:
-        """Loads the newest readable checkpoint, if any, and drops the metric records after its step.
+        """Loads the newest usable checkpoint, if any; writes nothing but the renaming aside of an
+        unusable newer one (checkpoint.CheckpointDir.load_latest).
 
-        Without a checkpoint every record is dropped: they belong to a run that died before
-        its first checkpoint and whose steps are about to be taken again.
+        The optimisers' counts of consecutive skipped updates start from zero: the run stops after
+        `max_nonfinite` skips in a row in this process, not after a count an old checkpoint holds.
         """
-        found = self.checkpoints.load_latest(map_location=self.device)
-        if found is not None:
-            self.state.load_state_dict(found[1])
+        found = self.checkpoints.load_latest(map_location=self.device, use=self.state.load_state_dict)
+        self.learner.forget_skips()
+        self.restored = found[0] if found is not None else False
+        return found is not None
+
+    def _resume_logs(self) -> None:
+        """Drops the metric records after the restored step (all of them without a checkpoint: they
+        belong to a run that died before its first checkpoint and whose steps are taken again)."""
         dropped = self.logger.resume(self.step)
-        if found is not None:
-            print(f"[train] resumed from {found[0].name} at step {self.step:,}"
+        if self.restored:
+            print(f"[train] resumed from {self.restored.name} at step {self.step:,}"
                   + (f" ({dropped} metric records after it dropped)" if dropped else ""))
         elif dropped:
             print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
-        return found is not None
