@@ -23,7 +23,7 @@ import sys
 import traceback
 
 from director import config as cfg
-from director.checkpoint import CheckpointError, StorageError
+from director.checkpoint import CheckpointError, StorageError, storage_error
 from director.console import pipe_safe_streams, say
 
 DEFAULT_PRESETS = ("pinpad", "small")
@@ -40,7 +40,11 @@ def resolve_run(argv: list[str]) -> tuple[cfg.Config, pathlib.Path]:
     requested = cfg.build(names or DEFAULT_PRESETS, overrides)
     logdir = pathlib.Path(requested.logdir or f"logdir/{requested.agent}_{requested.task}")
     saved_path = logdir / "config.yaml"
-    if saved_path.exists():
+    try:
+        resuming = saved_path.exists()
+    except OSError as error:  # e.g. a name too long for the file system
+        raise storage_error(error, f"the logdir {logdir} cannot be used") from None
+    if resuming:
         saved = cfg.Config.load(saved_path)
         config = saved
         blocks = cfg.presets()

@@ -31,6 +31,8 @@ defaults:
     episodic: true
     restart: true            # restart crashed env workers
     timeout: 120.0           # seconds an env worker may take for one step before it is restarted
+    max_failures: 5          # failures of one env in a row that stop the run
+    backoff: 1.0             # seconds before the second restart in a row of an env, doubling after
     again: false
     termination: false
     weaker: 1.0
@@ -131,6 +133,8 @@ ranges:
   env.camera: '[-1, inf)'        # -1: the suite's default camera
   env.length: '[0, inf)'         # 0: the suite's own episode length
   env.timeout: '(0, inf)'
+  env.max_failures: '[1, inf)'
+  env.backoff: '[0, inf)'
   env.weaker: '[0, inf)'
   replay.size: '[1, inf)'
   replay.chunk: '[2, inf)'

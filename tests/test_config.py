@@ -1,3 +1,5 @@
+import re
+
 import pytest
 import yaml
 
@@ -105,3 +107,31 @@ def test_value_checks():
     from director.envs import EnvError
     with pytest.raises(EnvError, match="unknown task 'pinpd_three'; known: pinpad_three"):
         resolve_run(["--task", "pinpd_three", "--logdir", "/nonexistent/x"])
+
+
+def test_every_numeric_key_has_a_range_that_its_defaults_and_presets_meet():
+    defaults = cfg.defaults()
+    numeric = cfg.numeric_keys(defaults)
+    assert "discount" in numeric and "env.size" in numeric and "seed" in numeric
+    assert [key for key in numeric if cfg.range_of(key) is None] == []
+    unused = [pattern for pattern in cfg.ranges()
+              if not any(key == pattern or re.fullmatch(pattern, key) for key in numeric)]
+    assert unused == []  # no range for a key that is gone
+    for name in cfg.presets():
+        if name not in cfg.NOT_PRESETS:
+            cfg.check_ranges(cfg.build([name]))
+
+
+def test_intervals_include_and_exclude_their_ends_and_refuse_inf_and_nan():
+    closed, open_ = cfg.Interval.parse("[0, 1]"), cfg.Interval.parse("(0, inf)")
+    assert 0 in closed and 1 in closed and 1.5 not in closed and -1e-9 not in closed
+    assert 0 not in open_ and 1e300 in open_ and float("inf") not in open_ and float("nan") not in open_
+    with pytest.raises(cfg.ConfigError, match="not written like"):
+        cfg.Interval.parse("0..1")
+    with pytest.raises(cfg.ConfigError, match=r"rssm.deter=0 is out of range; accepted: an integer in \[1, inf\)"):
+        cfg.check_ranges(cfg.build(["debug"], {"rssm.deter": 0}))
+
+
+def test_ranges_is_not_a_preset():
+    with pytest.raises(cfg.ConfigError, match="unknown preset 'ranges'"):
+        cfg.build(["ranges"])

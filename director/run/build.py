@@ -27,7 +27,7 @@ from director.run.learner import TrainingDiverged
 from director.run.train import Trainer
 from director.spaces import ActionSpace
 
-DRIVER_OPTIONS = ("amount", "parallel", "restart", "timeout")  # env keys for the driver, not the envs
+DRIVER_OPTIONS = ("amount", "parallel", "restart", "timeout", "max_failures", "backoff")  # for the driver
 
 
 class RunFailed(SystemExit):
@@ -78,8 +78,9 @@ def env_options(config) -> dict[str, Any]:
 
 def make_driver(config, amount: int | None = None) -> Driver:
     make = functools.partial(make_env, config.task, **env_options(config))
-    return Driver([make] * (amount or config.env.amount), parallel=config.env.parallel == "process",
-                  restart=config.env.restart, timeout=config.env.timeout, seed=config.seed)
+    e = config.env
+    return Driver([make] * (amount or e.amount), parallel=e.parallel == "process", restart=e.restart,
+                  timeout=e.timeout, seed=config.seed, max_failures=e.max_failures, backoff=e.backoff)
 
 
 def make_agent(config, obs_space, act_space: ActionSpace, device: torch.device) -> Agent:
