@@ -370,6 +370,32 @@ def test_nonfinite_updates_are_counted_and_divergence_stops_with_a_checkpoint(tm
     assert path.name == f"ckpt_{state['step']:012d}.pt"
 
 
+def test_a_resumed_run_counts_skipped_updates_from_zero(tmp_path):
+    import torch
+
+    from director import checkpoint as ckpt
+    logdir = tmp_path / "run"
+    config = debug_config(logdir, **{"train.max_nonfinite": 3})
+    first = build(config, logdir)
+    first.run()
+    first.driver.close()
+    path = ckpt.CheckpointDir(logdir / "checkpoints").latest()
+    state = torch.load(path, weights_only=True)
+    for optimizer in state["agent"]["optimizers"].values():
+        optimizer["skipped"] = 2  # an earlier process ended one skip short of the limit
+    torch.save(state, path)
+
+    second = build(config, logdir)
+    assert second.restore()
+    assert all(opt.skipped == 0 for opt in second.agent.optimizers().values())
+    batch = second.replay.sample(config.batch_size)
+    batch["reward"][:] = np.nan
+    second.replay.sample = lambda size: batch
+    second.learner.update()  # one non-finite update after the resume: no divergence
+    assert second.agent.optimizers()["wm"].skipped == 1 and second.learner.diverged() is None
+    second.driver.close()
+
+
 def test_cli_reports_divergence_without_a_traceback(tmp_path):
     logdir = tmp_path / "run"
     args = ["train", "--configs", "pinpad", "debug", "--agent", "dreamer", "--task", "pinpad_three",
