@@ -1,8 +1,9 @@
-"""Optimiser wrapper (spec §1.8) and adaptive loss scales (spec §1.9)."""
+"""Adam with the reference's ε convention, the optimiser wrapper, and adaptive loss scales."""
 
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Iterable
 
 import torch
@@ -10,6 +11,7 @@ from torch import nn
 
 WD_PATTERNS = ("kernel",)
 ADAPT_IMPLS = ("mult", "prop", "fixed")
+ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")
 
 
 def _collect_params(params_or_modules) -> list[nn.Parameter]:
@@ -25,14 +27,77 @@ def _collect_params(params_or_modules) -> list[nn.Parameter]:
     return params
 
 
+class Adam(torch.optim.Optimizer):
+    """Adam as Keras computes it: ε is added to √v before the bias correction.
+
+    With moments m ← β₁·m + (1 − β₁)·g and v ← β₂·v + (1 − β₂)·g², step t (from 1) applies
+
+        p ← p − lr·√(1 − β₂ᵗ)/(1 − β₁ᵗ) · m/(√v + ε)  =  p − lr · m̂/(√v̂ + ε/√(1 − β₂ᵗ)),
+
+    with m̂ = m/(1 − β₁ᵗ), v̂ = v/(1 − β₂ᵗ). `torch.optim.Adam` divides by √v̂ + ε instead, so in its terms
+    this ε is ε/√(1 − β₂ᵗ): 31.6× larger at step 1, 3.2× at step 100, → ε as t grows. A parameter without a
+    gradient is skipped (its moments and step count stay). All parameters are updated in one pass of
+    `torch._foreach_*` ops. The state has torch Adam's layout (`step`, `exp_avg`, `exp_avg_sq` per
+    parameter), so a torch Adam state loads; the hyperparameters stay the constructor's.
+    """
+
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-6):
+        super().__init__(params, {"lr": lr, "betas": tuple(betas), "eps": eps})
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        if closure is not None:
+            raise ValueError("Adam.step takes no closure")
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            states = [self.state[p] for p in params]
+            for param, state in zip(params, states):
+                if not state:
+                    state["step"] = torch.zeros((), dtype=torch.float32)  # on the host: reading it never syncs
+                    state["exp_avg"] = torch.zeros_like(param, memory_format=torch.preserve_format)
+                    state["exp_avg_sq"] = torch.zeros_like(param, memory_format=torch.preserve_format)
+            beta1, beta2 = group["betas"]
+            grads = [p.grad for p in params]
+            exp_avgs = [s["exp_avg"] for s in states]
+            exp_avg_sqs = [s["exp_avg_sq"] for s in states]
+            steps = [s["step"] for s in states]
+            torch._foreach_add_(steps, 1.0)
+            torch._foreach_lerp_(exp_avgs, grads, 1.0 - beta1)
+            torch._foreach_mul_(exp_avg_sqs, beta2)
+            torch._foreach_addcmul_(exp_avg_sqs, grads, grads, value=1.0 - beta2)
+            denom = torch._foreach_sqrt(exp_avg_sqs)
+            torch._foreach_add_(denom, group["eps"])
+            sizes = [-group["lr"] * math.sqrt(1.0 - beta2**t) / (1.0 - beta1**t)
+                     for t in (float(s) for s in steps)]
+            torch._foreach_addcdiv_(params, exp_avgs, denom, sizes)
+        return None
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        for index, state in state_dict["state"].items():
+            if set(state) != set(ADAM_STATE):
+                raise ValueError(f"the saved optimiser state of parameter {index} has keys {sorted(state)}, "
+                                 f"not Adam's {list(ADAM_STATE)}: it was saved by another optimiser")
+        hyper = [{k: group[k] for k in self.defaults} for group in self.param_groups]
+        super().load_state_dict(state_dict)
+        for group, own in zip(self.param_groups, hyper):
+            for key in [k for k in group if k != "params"]:
+                del group[key]
+            group.update(own)
+        for state in self.state.values():  # torch's fused Adam keeps the step count on the device
+            state["step"] = torch.tensor(float(state["step"]), dtype=torch.float32)
+
+
 class Optimizer:
-    """Adam (β 0.9, 0.999) with global-norm clipping and decoupled weight decay on kernels (spec §1.8).
+    """Adam (β 0.9, 0.999, Keras ε) with global-norm clipping and decoupled weight decay on kernels.
 
     `step(loss)` computes the gradients of the float32 scalar `loss` w.r.t. this optimiser's parameters only
-    (other modules' `.grad` stay untouched), clips their global norm at `clip`, and — only when the loss and
-    the norm are finite — applies `p ← p·(1 − wd·lr)` to kernels (parameters with ndim ≥ 2: weight matrices,
-    conv kernels; never biases, norm parameters or 1-D vectors), then the Adam step. A non-finite loss or
-    gradient skips the whole update. `scaler` is an optional `torch.amp.GradScaler` for CUDA float16.
+    (other modules' `.grad` stay untouched), scales them by clip/max(norm, clip) when their global norm
+    exceeds `clip` (no clipping when `clip` is 0), and — only when the loss and the norm are finite —
+    applies `p ← p·(1 − wd·lr)` to kernels (parameters with ndim ≥ 2: weight matrices, conv kernels; never
+    biases, norm parameters or 1-D vectors), then the Adam step. A non-finite loss or gradient skips the
+    whole update. `scaler` is an optional `torch.amp.GradScaler` for CUDA float16.
     """
 
     def __init__(self, name: str, params_or_modules: nn.Module | Iterable, lr: float, eps: float = 1e-6,
@@ -44,9 +109,7 @@ class Optimizer:
         self.params = _collect_params(params_or_modules)
         if not self.params:
             raise ValueError(f"optimizer '{name}' got no trainable parameters")
-        self.kernels = [p for p in self.params if p.ndim >= 2]
-        fused = True if all(p.is_cuda for p in self.params) else None
-        self.opt = torch.optim.Adam(self.params, lr=lr, betas=(0.9, 0.999), eps=eps, fused=fused)
+        self.opt = Adam(self.params, lr=lr, betas=(0.9, 0.999), eps=eps)
         self.steps = 0    # updates applied
         self.skipped = 0  # consecutive skipped (non-finite) updates
 
@@ -64,26 +127,32 @@ class Optimizer:
         scaled = self.scaler.scale(loss) if self.scaler is not None else loss
         grads = torch.autograd.grad(scaled, params, retain_graph=retain_graph, allow_unused=True)
         for param, grad in zip(params, grads):
-            param.grad = grad
+            # autograd may hand back a broadcast view (e.g. of a sum); the in-place clip needs real memory
+            param.grad = grad.contiguous() if grad is not None and 0 in grad.stride() else grad
         if self.scaler is not None:
             self.scaler.unscale_(self.opt)
-        norm = nn.utils.clip_grad_norm_(params, self.clip).to(loss.device)  # norm before clipping
-        finite = torch.isfinite(loss.detach()) & torch.isfinite(norm)
-        if finite.item():  # the one host sync of the step
-            if self.wd and self.kernels:
-                with torch.no_grad():
-                    torch._foreach_mul_(self.kernels, 1.0 - self.wd * self.lr)  # decoupled weight decay
-            if self.scaler is not None:
-                self.scaler.step(self.opt)
+        with torch.no_grad():
+            updated = [p for p in params if p.grad is not None]
+            grads = [p.grad for p in updated]
+            norm = _global_norm(grads, loss.device)  # before clipping
+            if self.clip and grads:
+                torch._foreach_mul_(grads, self.clip / norm.clamp(min=self.clip))
+            finite = torch.isfinite(loss.detach()) & torch.isfinite(norm)
+            if finite.item():  # the one host sync of the step
+                kernels = [p for p in updated if p.ndim >= 2]
+                if self.wd and kernels:
+                    torch._foreach_mul_(kernels, 1.0 - self.wd * self.lr)  # decoupled weight decay
+                if self.scaler is not None:
+                    self.scaler.step(self.opt)
+                else:
+                    self.opt.step()
+                self.steps += 1
+                self.skipped = 0
             else:
-                self.opt.step()
-            self.steps += 1
-            self.skipped = 0
-        else:
-            self.skipped += 1
+                self.skipped += 1
         metrics = {
             f"{self.name}_loss": loss.detach(),
-            f"{self.name}_grad_norm": norm.detach(),
+            f"{self.name}_grad_norm": norm,
             f"{self.name}_grad_overflow": (~finite).float(),
             f"{self.name}_grad_steps": torch.full((), float(self.steps), device=loss.device),
         }
@@ -97,12 +166,23 @@ class Optimizer:
                 "scaler": self.scaler.state_dict() if self.scaler is not None else None}
 
     def load_state_dict(self, state: dict) -> None:
+        """Loads `state_dict()`'s output; a checkpoint of `torch.optim.Adam` loads too (same moments)."""
         # torch keeps same-device tensors of `state` as they are: copy them, or this optimiser would
         # share (and see every in-place update of) another live optimiser's Adam moments.
-        self.opt.load_state_dict(copy.deepcopy(state["adam"]))
+        try:
+            self.opt.load_state_dict(copy.deepcopy(state["adam"]))
+        except (KeyError, ValueError) as error:
+            raise ValueError(f"optimizer '{self.name}': {error}") from None
         self.steps, self.skipped = int(state["steps"]), int(state["skipped"])
         if self.scaler is not None and state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
+
+
+def _global_norm(grads: list[torch.Tensor], device: torch.device) -> torch.Tensor:
+    """√(Σ‖g‖²) over all gradients, float32 on `device` (0 when there are none)."""
+    if not grads:
+        return torch.zeros((), device=device)
+    return torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads))).to(device)
 
 
 class AutoAdapt(nn.Module):

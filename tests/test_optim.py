@@ -1,5 +1,6 @@
 import copy
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -46,21 +47,70 @@ def test_weight_decay_touches_kernels_only():
     assert not torch.equal(decayed.linear.weight, plain.linear.weight)
 
 
-def test_adam_step_matches_torch_adam():
+def test_one_adam_step_has_the_keras_epsilon():
+    # Step 1 with lr 0.1, ε 1e-6: m = 0.1·g, v = 0.001·g², p ← p − lr·√0.001/0.1 · m/(√v + ε)
+    # = p − 0.1·√0.001·g/(√0.001·|g| + ε). For g = 1e-4: 0.1·3.16228e-7/(3.16228e-6 + 1e-6) = 0.0759747;
+    # torch's ε placement (m̂/(√v̂ + ε)) would step 0.0990099. Large gradients hardly see ε.
+    param = nn.Parameter(torch.tensor([1.0, -2.0, 0.5]))
+    grad = torch.tensor([1e-4, -2e-3, 0.5])
+    opt = Optimizer("actor", [param], lr=0.1, eps=1e-6, clip=0.0)
+    opt.step((param * grad).sum())
+    expected = torch.tensor([0.9240253073, -1.9015565280, 0.4000063242])
+    torch.testing.assert_close(param.detach(), expected, rtol=0, atol=2e-7)
+    state = opt.opt.state[param]
+    assert state["step"].item() == 1.0 and state["step"].device.type == "cpu"
+    torch.testing.assert_close(state["exp_avg"], 0.1 * grad)
+    torch.testing.assert_close(state["exp_avg_sq"], 0.001 * grad**2)
+
+
+def _keras_adam_loop(model, batches, scales, lr, eps, clip, wd):
+    """Hand-written reference: gradients from autograd, then the update in float64 numpy, step by step."""
+    params = list(model.parameters())
+    values = [p.detach().double().numpy().copy() for p in params]
+    m = [np.zeros_like(v) for v in values]
+    v = [np.zeros_like(x) for x in values]
+    for t, (x, scale) in enumerate(zip(batches, scales), 1):
+        with torch.no_grad():
+            for p, value in zip(params, values):
+                p.copy_(torch.from_numpy(value))
+        grads = [g.double().numpy() for g in torch.autograd.grad(scale * _loss(model, x), params)]
+        norm = np.sqrt(sum((g**2).sum() for g in grads))
+        grads = [g * clip / max(norm, clip) for g in grads]
+        for i, (value, g) in enumerate(zip(values, grads)):
+            if value.ndim >= 2:
+                value *= 1 - wd * lr
+            m[i] = 0.9 * m[i] + 0.1 * g
+            v[i] = 0.999 * v[i] + 0.001 * g**2
+            value -= lr * np.sqrt(1 - 0.999**t) / (1 - 0.9**t) * m[i] / (np.sqrt(v[i]) + eps)
+    return values
+
+
+def test_adam_steps_match_a_hand_written_keras_loop():
     torch.manual_seed(1)
     model = Toy()
     reference = copy.deepcopy(model)
-    opt = Optimizer("model", model, lr=1e-2, eps=1e-6, clip=1e9)
-    torch_opt = torch.optim.Adam(reference.parameters(), lr=1e-2, betas=(0.9, 0.999), eps=1e-6)
+    # Small loss scales keep gradients near ε, large ones make the clip act on some steps.
+    batches = [torch.randn(8, 4) for _ in range(6)]
+    scales = (1e-6, 1e-2, 30.0, 1e-5, 1e-2, 0.1)
+    opt = Optimizer("model", model, lr=1e-2, eps=1e-4, clip=5.0, wd=0.3)
+    norms = [opt.step(scale * _loss(model, x))["model_grad_norm"].item() for x, scale in zip(batches, scales)]
+    assert min(norms) < 1e-3 and sum(n > 5.0 for n in norms) == 2 and opt.steps == len(batches)
+    expected = _keras_adam_loop(reference, batches, scales, lr=1e-2, eps=1e-4, clip=5.0, wd=0.3)
+    for param, want in zip(model.parameters(), expected):
+        torch.testing.assert_close(param.detach().double(), torch.from_numpy(want), rtol=1e-5, atol=1e-6)
+
+
+def test_torch_adam_steps_elsewhere_when_gradients_are_near_epsilon():
+    torch.manual_seed(1)
+    ours, theirs = Toy(), Toy()
+    theirs.load_state_dict(ours.state_dict())
     x = torch.randn(8, 4)
-    for _ in range(3):
-        opt.step(_loss(model, x))
-        torch_opt.zero_grad()
-        _loss(reference, x).backward()
-        torch_opt.step()
-    for a, b in zip(model.parameters(), reference.parameters()):
-        torch.testing.assert_close(a, b)
-    assert opt.steps == 3
+    Optimizer("model", ours, lr=1e-2, eps=1e-4, clip=0.0).step(1e-5 * _loss(ours, x))  # gradients of order ε
+    torch_opt = torch.optim.Adam(theirs.parameters(), lr=1e-2, eps=1e-4)
+    (1e-5 * _loss(theirs, x)).backward()
+    torch_opt.step()
+    gap = max((a - b).abs().max().item() for a, b in zip(ours.parameters(), theirs.parameters()))
+    assert gap > 1e-3  # steps of at most lr = 1e-2: the two conventions differ by tens of percent
 
 
 def test_clipping_caps_the_global_norm_and_reports_the_raw_norm():
@@ -157,6 +207,73 @@ def test_state_dict_round_trip_gives_identical_next_step():
     clone_opt.step(_loss(clone, x))
     for a, b in zip(model.parameters(), clone.parameters()):
         assert torch.equal(a, b)
+
+
+def test_a_torch_adam_state_loads_and_keeps_its_moments():
+    torch.manual_seed(5)
+    old = Toy()
+    torch_opt = torch.optim.Adam(old.parameters(), lr=0.5, eps=1e-6)  # what checkpoints held before
+    x = torch.randn(8, 4)
+    for _ in range(3):
+        torch_opt.zero_grad()
+        _loss(old, x).backward()
+        torch_opt.step()
+    model = Toy()
+    model.load_state_dict(old.state_dict())
+    opt = Optimizer("model", model, lr=1e-2, eps=1e-6, clip=0.0)
+    opt.load_state_dict({"adam": torch_opt.state_dict(), "steps": 3, "skipped": 0, "scaler": None})
+    assert opt.lr == 1e-2 and opt.opt.param_groups[0]["eps"] == 1e-6  # the config's, not the checkpoint's
+    assert set(opt.opt.param_groups[0]) == {"params", "lr", "betas", "eps"}
+    for param, old_param in zip(model.parameters(), old.parameters()):
+        state, old_state = opt.opt.state[param], torch_opt.state[old_param]
+        assert torch.equal(state["exp_avg"], old_state["exp_avg"])
+        assert state["exp_avg"].data_ptr() != old_state["exp_avg"].data_ptr()
+        assert state["step"].item() == 3.0
+    # The next step is Keras step 4 from the loaded moments.
+    before = [p.detach().clone() for p in model.parameters()]
+    moments = [(torch_opt.state[p]["exp_avg"].clone(), torch_opt.state[p]["exp_avg_sq"].clone())
+               for p in old.parameters()]
+    grads = torch.autograd.grad(_loss(model, x), list(model.parameters()))
+    opt.step(_loss(model, x))
+    for param, start, grad, (m, v) in zip(model.parameters(), before, grads, moments):
+        m, v = 0.9 * m + 0.1 * grad, 0.999 * v + 0.001 * grad**2
+        want = start - 1e-2 * (1 - 0.999**4) ** 0.5 / (1 - 0.9**4) * m / (v.sqrt() + 1e-6)
+        torch.testing.assert_close(param.detach(), want)
+
+
+def test_another_optimizers_state_fails_with_a_clear_message():
+    model = Toy()
+    sgd = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9)
+    _loss(model, torch.randn(8, 4)).backward()
+    sgd.step()
+    opt = Optimizer("critic", model, lr=1e-3)
+    with pytest.raises(ValueError, match="optimizer 'critic': .* not Adam's .* saved by another optimiser"):
+        opt.load_state_dict({"adam": sgd.state_dict(), "steps": 1, "skipped": 0})
+    other = Optimizer("critic", nn.Linear(4, 3), lr=1e-3)
+    other.step(other.params[0].sum() + other.params[1].sum())
+    with pytest.raises(ValueError, match="optimizer 'critic': "):
+        opt.load_state_dict(other.state_dict())  # another parameter layout
+
+
+def test_parameters_without_gradient_keep_their_moments_and_step_count():
+    model = Toy()
+    opt = Optimizer("model", model, lr=1e-2, wd=0.5)
+    x = torch.randn(8, 4)
+    opt.step(_loss(model, x))
+    weight = model.linear.weight.detach().clone()
+    opt.step(model.initial.sum())  # reaches only `initial`
+    assert torch.equal(model.linear.weight, weight)  # neither the Adam step nor the decay
+    assert opt.opt.state[model.linear.weight]["step"].item() == 1.0
+    assert opt.opt.state[model.initial]["step"].item() == 2.0 and opt.steps == 2
+
+
+def test_clip_zero_means_no_clipping():
+    torch.manual_seed(3)
+    model = Toy()
+    opt = Optimizer("model", model, lr=1e-3, clip=0.0)
+    metrics = opt.step(_loss(model, torch.randn(8, 4)) * 1e3)
+    norm = torch.sqrt(sum(p.grad.pow(2).sum() for p in model.parameters()))
+    assert metrics["model_grad_norm"] > 100 and torch.allclose(norm, metrics["model_grad_norm"])
 
 
 # AutoAdapt (spec §1.9) ------------------------------------------------------------------------------------
