@@ -44,7 +44,7 @@ class VFunction(nn.Module):
         super().__init__()
         c = config.critic
         self.name, self.inputs = name, list(inputs)
-        self.net = nets.MLP(in_dim, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale)
+        self.net = nets.MLP(in_dim, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale, float32=True)
         self.target_net = copy.deepcopy(self.net).requires_grad_(False)
         self.use_slow = config.slow_target
         self.slow_every = config.slow_target_update

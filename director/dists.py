@@ -247,11 +247,18 @@ def variance_scaling_(weight: torch.Tensor, scale: float) -> torch.Tensor:
         return weight.uniform_(-limit, limit) if limit > 0 else weight.zero_()
 
 
+def float32_linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """`layer(x)` computed in float32, also under autocast (whose bf16 keeps 8 significant bits)."""
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.float())
+
+
 class DistHead(nn.Module):
     """Output layer (spec §1.1 DistLayer): features [..., in_dim] -> distribution with event `shape`.
 
     A Linear with bias to prod(shape) outputs (VarianceScaling(outscale) kernel, zero bias), reshaped to
-    `[..., *shape]`, cast to float32. `normal` adds a Glorot-initialised Linear for the std.
+    `[..., *shape]`. It runs in float32 under autocast too, so values, logits and means are never rounded
+    to bf16. `normal` adds a Glorot-initialised Linear for the std.
     """
 
     def __init__(self, in_dim: int, shape: tuple | int, dist: str, outscale: float = 1.0, unimix: float = 0.0,
@@ -276,7 +283,7 @@ class DistHead(nn.Module):
 
     def forward(self, x: torch.Tensor):
         lead = x.shape[:-1]
-        out = self.out(x).float().reshape(*lead, *self.shape)
+        out = float32_linear(self.out, x).reshape(*lead, *self.shape)
         event_dims = len(self.shape)
         if self.dist == "mse":
             return MSEDist(out, event_dims)
@@ -286,7 +293,7 @@ class DistHead(nn.Module):
             return BernoulliDist(out, event_dims)
         if self.dist == "onehot":
             return OneHotDist(out, self.unimix, event_dims)
-        std = self.std_layer(x).float().reshape(*lead, *self.shape)
+        std = float32_linear(self.std_layer, x).reshape(*lead, *self.shape)
         return NormalDist(out, std, self.minstd, self.maxstd)
 
 

@@ -116,8 +116,10 @@ def goal_reward(name: str, goal: torch.Tensor, deter: torch.Tensor, skill: torch
         return dist.log_prob(code)
     if name == "encprob":
         return dist.log_prob(code).exp()
-    probs = dist.probs.reshape(*code.shape[:-2], -1)
-    code = code.reshape(*code.shape[:-2], -1)
+    # Both the probabilities p [.., latents, classes] and the code z are divided by ‖p‖, the Frobenius norm
+    # over latents × classes: p·z/‖p‖² (not a cosine: ‖z‖ is not divided out), −mean((p − z)²)/‖p‖².
+    probs = dist.probs
+    sqnorm = probs.square().sum((-2, -1))
     if name == "enc_normed_cos":
-        return F.cosine_similarity(probs, code, dim=-1, eps=EPS)
-    return -((probs - code) ** 2).mean(-1)  # enc_normed_squared
+        return (probs * code).sum((-2, -1)) / sqnorm
+    return -(probs - code).square().mean((-2, -1)) / sqnorm  # enc_normed_squared

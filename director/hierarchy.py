@@ -211,9 +211,11 @@ class Director(LatentAgent):
             traj = self.imagine_carry(start, is_terminal)
             traj.update(self._rewards(traj))
         traj = {k: v.float() if v.is_floating_point() else v for k, v in traj.items()}
+        # Before split_traj, as the reference: a segment's bootstrap entry keeps goal_K − deter_K with the
+        # next goal, while its `goal` is swapped back to the segment's own.
+        traj["delta"] = traj["goal"] - traj["deter"]
         with self.autocast():
             wtraj = split_traj(traj, self.imag_k, self.discount)
-            wtraj["delta"] = wtraj["goal"] - wtraj["deter"]
             metrics.update({f"worker_{k}": v for k, v in self.worker.update(wtraj).items()})
             mtraj = abstract_traj({k: v.detach() for k, v in traj.items()}, self.imag_k, self.discount)
             metrics.update({f"manager_{k}": v for k, v in self.manager.update(mtraj).items()})

@@ -83,12 +83,15 @@ class Dense(nn.Module):
 class MLP(nn.Module):
     """[..., in_dim] -> `layers` × Dense(units) -> DistHead(shape, dist), or the features [..., units]
     when `shape` is None (spec §1.1 MLP). `dist_kwargs` go to DistHead (unimix, minstd, maxstd).
-    `out_dim` is the feature size (units, or in_dim when layers = 0)."""
+    `out_dim` is the feature size (units, or in_dim when layers = 0). With `float32` the whole network
+    runs in float32 under autocast too (the critics and the reward and continue heads, whose outputs
+    feed returns)."""
 
     def __init__(self, in_dim: int, shape: tuple | int | None, layers: int, units: int, act: str = "elu",
-                 norm: str = "layer", dist: str = "mse", outscale: float = 1.0, **dist_kwargs):
+                 norm: str = "layer", dist: str = "mse", outscale: float = 1.0, float32: bool = False,
+                 **dist_kwargs):
         super().__init__()
-        self.in_dim = in_dim
+        self.in_dim, self.float32 = in_dim, float32
         dims = [in_dim] + [units] * layers
         self.layers = nn.Sequential(*[Dense(i, o, act, norm) for i, o in zip(dims[:-1], dims[1:])])
         self.out_dim = dims[-1]
@@ -97,6 +100,12 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor):
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"MLP expects inputs [..., {self.in_dim}], got {list(x.shape)}")
+        if self.float32:
+            with torch.autocast(x.device.type, enabled=False):
+                return self._forward(x.float())
+        return self._forward(x)
+
+    def _forward(self, x: torch.Tensor):
         lead = x.shape[:-1]
         feat = self.layers(x.reshape(-1, self.in_dim)).reshape(*lead, self.out_dim)
         return feat if self.head is None else self.head(feat)

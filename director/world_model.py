@@ -260,7 +260,7 @@ class WorldModel(nn.Module):
 
     @staticmethod
     def _head(feat: int, c) -> nets.MLP:
-        return nets.MLP(feat, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale)
+        return nets.MLP(feat, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale, float32=True)
 
     def _scale(self, key: str) -> float:
         if key in ("kl", "reward", "cont"):

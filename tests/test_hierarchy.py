@@ -250,8 +250,8 @@ def test_no_gradient_crosses_the_levels():
     start = {k: v.reshape(-1, *v.shape[2:]) for k, v in post.items()}
     traj = agent.imagine_carry(start, data["is_terminal"].reshape(-1))
     traj.update(agent._rewards(traj))
+    traj["delta"] = traj["goal"] - traj["deter"]
     wtraj = split_traj(traj, agent.imag_k, agent.discount)
-    wtraj["delta"] = wtraj["goal"] - wtraj["deter"]
     # The worker's actor loss reaches only the worker's actor.
     adv = torch.randn(wtraj["weight"][:-1].shape)
     loss, _ = agent.worker._actor_loss(wtraj, adv)
