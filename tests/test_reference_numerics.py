@@ -38,7 +38,7 @@ def test_critic_value_under_bf16_equals_float32():
     critic = VFunction("extr", config.rssm.deter + config.rssm.stoch * config.rssm.classes,
                        ["deter", "stoch"], config)
     with torch.no_grad():
-        critic.net.head.out.bias.fill_(symlog(torch.tensor(300.0)).item())  # V ≈ 300, where bf16 steps ≈ 2
+        critic.net.head.out.bias.fill_(symlog(torch.tensor(300.0)).item())  # V ≈ 300, where bf16 steps ≈ 9
         critic.target_net.load_state_dict(critic.net.state_dict())
     states = fixed_states(config)
     full = critic._value(states, slow=False)
