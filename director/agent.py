@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from director import nets
 from director.dists import symlog
 from director.hardware import resolve_precision
 from director.optim import Optimizer
@@ -95,6 +96,27 @@ class LatentAgent:
     def own(self, name: str, module: nn.Module) -> nn.Module:
         self.nets[name] = module
         return module
+
+    def compile_networks(self) -> None:
+        """`torch.compile` of the hot paths (config `compile`): the RSSM's posterior step (the observe
+        loop's body) and prior step (imagination's), and the layers of every MLP, encoder and decoder.
+
+        Each compiles at its first call, which makes the first train step slow (`director bench` reports
+        it), and is reused by later calls; a new input shape (the policy's batch, say) compiles once more.
+        """
+        # Every MLP shares its Sequential's code, and dynamo counts each instance and shape as a
+        # recompilation of that code: allow one per network and shape instead of the default 8.
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
+        torch._dynamo.config.accumulated_recompile_limit = max(
+            torch._dynamo.config.accumulated_recompile_limit, 4096)
+        rssm = self.wm.rssm
+        rssm._post_step = torch.compile(rssm._post_step)
+        rssm.img_step = torch.compile(rssm.img_step)
+        for module in self.nets.modules():
+            if isinstance(module, nets.MLP):
+                module.layers.compile()
+            elif isinstance(module, (nets.ConvEncoder, nets.ConvDecoder)):
+                module.net.compile()
 
     def autocast(self):
         if self.precision == "bf16":

@@ -293,8 +293,10 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     sync = _synchronizer(device)
     load_before = os.getloadavg()
 
-    flops = count_train_flops(agent, batch)  # also the first warm-up step
+    first = time.perf_counter()
+    flops = count_train_flops(agent, batch)  # also the first warm-up step (and any compilation)
     sync()
+    first_step = time.perf_counter() - first
     for _ in range(options["warmup"] - 1):
         agent.update(batch)
     sync()
@@ -335,12 +337,12 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
         "params": params,
         "machine": {"device": str(device), "cpu": _cpu_name(), "threads": torch.get_num_threads(),
                     "precision": agent.precision, "precision_config": config.precision,
-                    "precision_reason": agent.precision_reason, "torch": torch.__version__,
+                    "precision_reason": agent.precision_reason, "compile": config.compile, "torch": torch.__version__,
                     "python": platform.python_version(), "load_avg_before": list(load_before),
                     "load_avg_after": list(load_after),
                     # Linux reports kilobytes: the peak resident memory of this process so far.
                     "max_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20},
-        "train": {**train, "warmup": options["warmup"], "s_per_step": train["s_per_call"],
+        "train": {**train, "warmup": options["warmup"], "first_step_s": first_step, "s_per_step": train["s_per_call"],
                   "steps_per_s": train["calls_per_s"]},
         "policy": policy,
         "flops": {"train_step": flops["total"], "phases": flops["phases"], "forward": flops["forward"],
@@ -386,6 +388,8 @@ def format_table(r: dict[str, Any]) -> str:
         ("train step", f"{t['s_per_step']:.3f} s/step = {t['steps_per_s']:.3f} steps/s (mean of {t['count']} "
                        f"after {t['warmup']} warm-up; min {t['s_min']:.3f} s, max {t['s_max']:.3f} s; "
                        f"CPU share {t['cpu_share']:.0%})"),
+        ("first step", f"{t['first_step_s']:.1f} s (the FLOP-counted warm-up step"
+                       + (", including torch.compile)" if m["compile"] else ")")),
         ("policy", f"{p['s_per_call'] * 1e3:.2f} ms/call at batch {p['batch']} = {p['calls_per_s']:.1f} "
                    f"calls/s = {p['env_steps_per_s']:.0f} env steps/s (mean of {p['count']}; "
                    f"CPU share {p['cpu_share']:.0%})"),

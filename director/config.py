@@ -329,7 +329,6 @@ def check_values(config: Config) -> None:
     need(config.batch_size >= 1, "batch_size", "an integer >= 1")
     need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")
     need(config.transform_rewards in REWARD_TRANSFORMS, "transform_rewards", ", ".join(REWARD_TRANSFORMS))
-    need(not config.compile, "compile", "false (torch.compile is not implemented yet)")
     find_suite(config.task)  # raises with the known tasks
 
 

@@ -15,7 +15,7 @@ defaults:
   device: auto               # auto | cpu | cuda | cuda:N
   precision: auto            # auto | '32' | bf16 (autocast); auto: bf16 where the device computes it natively
   threads: 0                 # torch threads; 0 = 1 when env workers run in processes, else torch's default
-  compile: false             # torch.compile the train step's networks (not implemented yet: only false)
+  compile: false             # torch.compile the RSSM steps and every network (slow first step; see docs/benchmarks.md)
   batch_size: 16
 
   env:

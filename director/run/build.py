@@ -87,12 +87,15 @@ def make_agent(config, obs_space, act_space: ActionSpace, device: torch.device) 
     if config.agent not in agents:
         raise cfg.ConfigError(f"unknown agent '{config.agent}'; known: {', '.join(cfg.AGENTS)}")
     try:
-        return agents[config.agent](config, obs_space, act_space, device)
+        agent = agents[config.agent](config, obs_space, act_space, device)
     except cfg.ConfigError:
         raise
     except (ValueError, KeyError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
         raise cfg.ConfigError(f"cannot build the {config.agent} agent from this config: {message}") from error
+    if config.compile:
+        agent.compile_networks()
+    return agent
 
 
 def settings(config) -> Settings:
