@@ -1,9 +1,9 @@
 """Network building blocks (spec §1.1, §1.3, §1.4, §1.5).
 
 Everything is batch-major with any number of leading dims; vectors are `[..., D]` and images are
-channels-last `[..., H, W, C]` as observations are. Convolutions run on channels-last memory. Nothing
-forces a dtype except the distribution heads and the decoder mean, which are float32 (spec §1.8), so
-the modules run under `torch.autocast`.
+channels-last `[..., H, W, C]` as observations are. Convolutions run on channels-last memory. The modules
+run under `torch.autocast`; what stays float32 there is every output layer of a distribution (the heads'
+Linear, the image decoder's last layer) and the MLPs built with `float32=True`.
 """
 
 from __future__ import annotations
@@ -225,10 +225,14 @@ class ConvDecoder(nn.Module):
         if x.shape[-1] != self.in_dim:
             raise ValueError(f"ConvDecoder expects features [..., {self.in_dim}], got {list(x.shape)}")
         lead = x.shape[:-1]
+        *body, last = self.net
         x = x.reshape(-1, self.in_dim, 1, 1)
-        x = self.net(x)  # [N, C, H, W]
+        for layer in body:
+            x = layer(x)
+        with torch.autocast(x.device.type, enabled=False):  # the image mean's output layer in float32
+            x = last(x.float())  # [N, C, H, W]
         x = x.permute(0, 2, 3, 1).reshape(*lead, *self.out_shape)
-        return torch.sigmoid(x.float())
+        return torch.sigmoid(x)
 
 
 class NormGRUCell(nn.Module):

@@ -16,7 +16,15 @@ import torch
 from torch import nn
 
 from director import nets
-from director.dists import MSEDist, OneHotDist, kl_onehot, mode_onehot, straight_through_onehot, unimix_probs
+from director.dists import (
+    MSEDist,
+    OneHotDist,
+    float32_linear,
+    kl_onehot,
+    mode_onehot,
+    straight_through_onehot,
+    unimix_probs,
+)
 from director.optim import AutoAdapt, Optimizer
 
 State = dict[str, torch.Tensor]
@@ -148,7 +156,7 @@ class RSSM(nn.Module):
         return straight_through_onehot(unimix_probs(logit, self.unimix))
 
     def _logit(self, layer: nn.Linear, hidden: torch.Tensor) -> torch.Tensor:
-        return layer(hidden).float().reshape(*hidden.shape[:-1], self.stoch, self.classes)
+        return float32_linear(layer, hidden).reshape(*hidden.shape[:-1], self.stoch, self.classes)
 
     def get_stoch(self, deter: torch.Tensor) -> torch.Tensor:
         """The prior's mode one-hot for a deter vector (initial state, goal decoding)."""

@@ -10,6 +10,7 @@ from director import config as cfg
 from director.actor_critic import ImagActorCritic, VFunction
 from director.agent import make_agent
 from director.dists import DistHead, symlog
+from director.envs import make_env
 from director.goal_autoencoder import GoalAutoencoder
 from director.goal_rewards import goal_reward
 from director.run.driver import ActionSpace
@@ -82,22 +83,49 @@ def test_actor_hidden_layers_stay_bf16_and_its_output_layer_runs_in_float32():
     assert torch.equal(half, head(feat).logits)
 
 
+def test_bf16_train_step_runs_every_distribution_output_layer_in_float32():
+    """A whole Director train step under bf16: output layers of distributions and the float32 networks
+    produce float32, the other layers bf16."""
+    torch.manual_seed(0)
+    config = debug_config(precision="bf16")
+    env = make_env(config.task)
+    agent = make_agent(config, env.observation_space, ActionSpace(env.action_space))
+    dtypes = {}
+    for name, module in agent.named_modules():
+        if isinstance(module, (torch.nn.Linear, torch.nn.ConvTranspose2d, torch.nn.Conv2d)):
+            module.register_forward_hook(lambda m, i, out, name=name: dtypes.setdefault(name, set()).add(out.dtype))
+    agent.train(_batch(env.action_space.n))
+    last_conv = f"wm.decoder.cnn.net.{len(agent.wm.decoder.cnn.net) - 1}"
+    outputs = {n for n in dtypes if n.endswith((".head.out", ".head.std_layer", "_stats")) or n == last_conv}
+    full = {n for n in dtypes if n.startswith(("wm.heads.", "worker.critics.", "manager.critics."))}
+    assert {"wm.rssm.img_stats", "wm.rssm.obs_stats", "worker.actor.head.out", "goal_ae.dec.head.out",
+            "wm.heads.reward.layers.0.linear", "manager.critics.extr.net.layers.1.linear"} <= outputs | full
+    for name in outputs | full:
+        assert dtypes[name] == {torch.float32}, name
+    for name in set(dtypes) - outputs - full:
+        assert dtypes[name] == {torch.bfloat16}, name
+
+
+def _batch(actions, b=2, t=3, seed=0):
+    rng = np.random.default_rng(seed)
+    batch = {"image": rng.integers(0, 256, (b, t, 64, 64, 3), dtype=np.uint8),
+             "action": np.eye(actions, dtype=np.float32)[rng.integers(actions, size=(b, t))],
+             "reward": np.zeros((b, t), np.float32), "is_first": np.zeros((b, t), bool),
+             "is_last": np.zeros((b, t), bool), "is_terminal": np.zeros((b, t), bool)}
+    batch["is_first"][:, 0] = True
+    return batch
+
+
 # --------------------------------------------------------------------------- the worker's delta input
 
 
 def test_delta_is_computed_before_the_split_and_keeps_the_next_goal():
     torch.manual_seed(0)
-    from director.envs import make_env
     config = debug_config(**{"worker_inputs": ["deter", "stoch", "goal", "delta"]})
     env = make_env(config.task)
     agent = make_agent(config, env.observation_space, ActionSpace(env.action_space))
     b, t = 2, 3
-    rng = np.random.default_rng(0)
-    batch = {"image": rng.integers(0, 256, (b, t, 64, 64, 3), dtype=np.uint8),
-             "action": np.eye(5, dtype=np.float32)[rng.integers(5, size=(b, t))],
-             "reward": np.zeros((b, t), np.float32), "is_first": np.zeros((b, t), bool),
-             "is_last": np.zeros((b, t), bool), "is_terminal": np.zeros((b, t), bool)}
-    batch["is_first"][:, 0] = True
+    batch = _batch(5, b, t)
     seen = {}
     imagine, update = agent.imagine_carry, agent.worker.update
     agent.imagine_carry = lambda *a: seen.setdefault("traj", imagine(*a))
