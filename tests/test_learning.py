@@ -5,7 +5,7 @@ In the spirit of Stable-Baselines3's identity-env tests: tiny envs (tests/learni
 with margin against the values measured when the tests were written (given in each docstring). Each test
 uses the project's own training code for what it checks; where a whole-agent run would not fit in a
 minute, the test drives one component (said so in its docstring). Learning rates are 1e-3 instead of the
-reference's 1e-4 so that a few hundred updates suffice.
+reference's 1e-4 so that a few hundred updates suffice; `--slow` adds the bandit at the reference's rate.
 """
 
 import contextlib
@@ -13,6 +13,7 @@ import pathlib
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 from learning_envs import SIZE, ColourBandit, GridModel
 
@@ -27,14 +28,14 @@ from director.run.train import Settings, build_trainer
 LR = 1e-3
 
 
-def small_config(agent: str, seed: int = 0, **overrides):
-    """`debug` with 16×16 images and a 64-unit RSSM; `overrides` on top."""
+def small_config(agent: str, seed: int = 0, lr: float = LR, **overrides):
+    """`debug` with 16×16 images and a 64-unit RSSM, every learning rate `lr`; `overrides` on top."""
     return cfg.build(["debug"], {
         "agent": agent, "seed": seed, "device": "cpu",
         "encoder.cnn_keys": "image", "encoder.mlp_keys": "$^", "decoder.cnn_keys": "image",
         "decoder.mlp_keys": "$^", "encoder.cnn_kernels": [4, 4], "decoder.cnn_kernels": [6, 6],
         "rssm": {"deter": 64, "units": 64, "stoch": 8, "classes": 8},
-        "actor_opt.lr": LR, "critic_opt.lr": LR, "model_opt.lr": LR, "encdec_opt.lr": LR, **overrides})
+        "actor_opt.lr": lr, "critic_opt.lr": lr, "model_opt.lr": lr, "encdec_opt.lr": lr, **overrides})
 
 
 IMAGE_SPACE = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (SIZE, SIZE, 3), np.uint8)})
@@ -43,31 +44,45 @@ IMAGE_SPACE = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (SIZE, SIZE, 3), 
 # --------------------------------------------------------------------------- Dreamer, whole agent
 
 
-def test_dreamer_learns_the_colour_bandit(tmp_path: pathlib.Path):
-    """The whole agent through the training loop (prefill, replay, world model, actor-critic): 2 000 env
-    steps of two 16-step `ColourBandit` envs, one update every 4 steps (450 updates), then 20 episodes with
-    mode actions. Measured: return 15.0 of the best 15 (a random policy gets 7.5); seeds 1-4 gave
-    14.95-15.0. About 30 s."""
+def bandit_return(logdir: pathlib.Path, steps: int, lr: float) -> float:
+    """Trains Dreamer through the training loop (prefill, replay, world model, actor-critic) for `steps`
+    env steps of two 16-step `ColourBandit` envs, one update every 4 steps; returns the mean return of
+    20 episodes with mode actions."""
     torch.manual_seed(0)
-    config = small_config("dreamer", **{
-        "train": {"steps": 2000, "train_fill": 200, "train_every": 4, "eval_fill": 0, "log_every": 10**6,
+    config = small_config("dreamer", lr=lr, **{
+        "train": {"steps": steps, "train_fill": 200, "train_every": 4, "eval_fill": 0, "log_every": 10**6,
                   "eval_every": 10**6, "report_every": 10**6}})
-    logger = Logger(tmp_path, terminal=False, tensorboard=False, videos=False)
+    logger = Logger(logdir, terminal=False, tensorboard=False, videos=False)
     driver = Driver([ColourBandit] * 2, parallel=False, seed=0)
     try:
-        trainer = build_trainer(config, tmp_path, Settings.from_config(config), logger, driver)
+        trainer = build_trainer(config, logdir, Settings.from_config(config), logger, driver)
         trainer.run()
     finally:
         driver.close()
         logger.close()
-    assert trainer.updates == 451
+    assert trainer.updates == 1 + (steps - 200) // 4  # one after the prefill, then one per 4 steps
     evaluation = Driver([ColourBandit] * 4, parallel=False, seed=100)
     try:
         episodes = run_episodes(trainer.agent, evaluation, 20, None)
     finally:
         evaluation.close()
-    best = ColourBandit().length - 1
-    assert np.mean([e["return"] for e in episodes]) >= 0.9 * best
+    return float(np.mean([e["return"] for e in episodes]))
+
+
+BEST_BANDIT_RETURN = ColourBandit().length - 1  # a random policy gets half of it
+
+
+def test_dreamer_learns_the_colour_bandit(tmp_path: pathlib.Path):
+    """The whole agent: 2 000 env steps, 451 updates. Measured: return 15.0 of the best 15; seeds 1-4
+    gave 14.95-15.0. About 30 s."""
+    assert bandit_return(tmp_path, 2000, LR) >= 0.9 * BEST_BANDIT_RETURN
+
+
+@pytest.mark.slow
+def test_dreamer_learns_the_colour_bandit_at_the_reference_learning_rate(tmp_path: pathlib.Path):
+    """As above with the reference's learning rates (1e-4): 6 000 env steps, 1 451 updates. Measured:
+    14.9 (seed 1: 14.95); 2 000 steps gave 8.45. About 2 minutes."""
+    assert bandit_return(tmp_path, 6000, 1e-4) >= 0.9 * BEST_BANDIT_RETURN
 
 
 # --------------------------------------------------------------------------- the goal autoencoder
