@@ -65,26 +65,34 @@ class VFunction(nn.Module):
             state_dict[prefix + "_extra_state"] = state_dict.pop(prefix + "updates")
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def _value(self, traj: dict, slow: bool) -> torch.Tensor:
+    def _value(self, inputs: torch.Tensor, slow: bool) -> torch.Tensor:
         net = self.target_net if (slow and self.use_slow) else self.net
-        return net(nets.concat_inputs(traj, self.inputs)).mean
+        return net(inputs).mean
 
-    def return_and_baseline(self, traj: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """(λ-returns R [L, N], baseline v [L, N]), both from the slow target network."""
-        value = self._value(traj, slow=True)  # [L+1, N], symexp'd
+    def return_and_baseline(self, traj: dict, inputs: torch.Tensor | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(λ-returns R [L, N], baseline v [L, N]), both from the slow target network.
+
+        `inputs` is `concat_inputs(traj, self.inputs)` [L+1, N, D], if the caller already has it.
+        """
+        inputs = nets.concat_inputs(traj, self.inputs) if inputs is None else inputs
+        value = self._value(inputs, slow=True)  # [L+1, N], symexp'd
         reward = traj[f"reward_{self.name}"]
         disc = self.discount * traj["cont"][1:]
         return lambda_return(reward, value, disc, self.lam), value[:-1]
 
-    def train_step(self, traj: dict) -> tuple[dict[str, torch.Tensor], tuple | None]:
+    def train_step(self, traj: dict, inputs: torch.Tensor | None = None
+                   ) -> tuple[dict[str, torch.Tensor], tuple | None]:
         """Regress symlog(sg(R_t)) weighted by sg(weight_t); then maybe copy to the target.
 
         Returns the metrics and the (return, baseline) it regressed on, or None for the latter
-        when the slow net was just replaced (they are then stale for the actor).
+        when the slow net was just replaced (they are then stale for the actor). `inputs` as for
+        `return_and_baseline`.
         """
         traj = {k: v.detach() for k, v in traj.items()}
-        ret, base = self.return_and_baseline(traj)
-        dist = self.net(nets.concat_inputs({k: traj[k][:-1] for k in self.inputs}, self.inputs))
+        inputs = (nets.concat_inputs(traj, self.inputs) if inputs is None else inputs).detach()
+        ret, base = self.return_and_baseline(traj, inputs)
+        dist = self.net(inputs[:-1])
         loss = -(dist.log_prob(ret) * traj["weight"][:-1]).mean()
         metrics = self.opt.step(loss)
         copied = self._update_slow()
@@ -152,15 +160,17 @@ class ImagActorCritic(nn.Module):
         return self.actor(nets.concat_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
 
     def update(self, traj: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        # The networks' inputs [L+1, N, D], concatenated once for the critics and the actor.
+        inputs = nets.concat_inputs(traj, self.inputs)
         metrics, targets = {}, {}
         for name, critic in self.critics.items():
-            critic_metrics, targets[name] = critic.train_step(traj)
+            critic_metrics, targets[name] = critic.train_step(traj, inputs)
             metrics.update({f"{name}_{k}": v for k, v in critic_metrics.items()})
         total = 0.0
         for name, critic in self.critics.items():
             # REINFORCE needs no gradient through the return: reuse the critic's while still valid.
             reuse = self.grad == "reinforce" and targets[name] is not None
-            ret, base = targets[name] if reuse else critic.return_and_baseline(traj)
+            ret, base = targets[name] if reuse else critic.return_and_baseline(traj, inputs)
             ret_n = self.retnorms[name](ret)
             base_n = self.retnorms[name](base, update=False)
             score = self.scorenorms[name](ret_n - base_n)
@@ -168,14 +178,14 @@ class ImagActorCritic(nn.Module):
             total = total + self.scales[name] * score
         adv = self.advnorm(total)  # weighted sum, then EMA mean/std (spec §4.2 step 3)
         metrics.update(_stats("adv", adv))
-        loss, actor_metrics = self._actor_loss(traj, adv)
+        loss, actor_metrics = self._actor_loss(traj, adv, inputs)
         metrics.update(actor_metrics)
         metrics.update(self.opt.step(loss))
         return metrics
 
-    def _actor_loss(self, traj: dict, adv: torch.Tensor):
-        states = {k: v[:-1] for k, v in traj.items() if k in self.inputs}
-        dist = self.policy(states)
+    def _actor_loss(self, traj: dict, adv: torch.Tensor, inputs: torch.Tensor | None = None):
+        inputs = nets.concat_inputs(traj, self.inputs) if inputs is None else inputs
+        dist = self.actor(inputs[:-1].detach())  # the policy's inputs are stop-gradiented, as in `policy`
         if self.grad == "reinforce":
             objective = dist.log_prob(traj["action"][:-1].detach()) * adv.detach()
         else:

@@ -12,6 +12,7 @@ from director.dists import DistHead, symlog
 from director.envs import make_env
 from director.goal_autoencoder import GoalAutoencoder
 from director.goal_rewards import goal_reward
+from director.nets import concat_inputs
 from director.run.build import make_agent
 from director.spaces import ActionSpace
 from director.world_model import WorldModel
@@ -41,11 +42,11 @@ def test_critic_value_under_bf16_equals_float32():
     with torch.no_grad():
         critic.net.head.out.bias.fill_(symlog(torch.tensor(300.0)).item())  # V ≈ 300, where bf16 steps ≈ 9
         critic.target_net.load_state_dict(critic.net.state_dict())
-    states = fixed_states(config)
-    full = critic._value(states, slow=False)
+    inputs = concat_inputs(fixed_states(config), ["deter", "stoch"])
+    full = critic._value(inputs, slow=False)
     with torch.autocast(**BF16):
-        half = critic._value(states, slow=False)
-        slow = critic._value(states, slow=True)
+        half = critic._value(inputs, slow=False)
+        slow = critic._value(inputs, slow=True)
     assert half.dtype == torch.float32 and full.abs().min() > 100
     torch.testing.assert_close(half, full, rtol=1e-5, atol=0)
     torch.testing.assert_close(slow, full, rtol=1e-5, atol=0)
