@@ -142,10 +142,12 @@ class LatentAgent:
             state = self.initial_state(len(is_first))
         elif isinstance(state, tuple):  # (latent, action, carry), as checkpoints of earlier versions hold it
             state = dict(zip(("latent", "action", "carry"), state))
-        with self.autocast():
-            embed = self.wm.encoder(data)
-            latent = self.wm.rssm.obs_step(state["latent"], state["action"], embed, data["is_first"])
-            outputs, carry = self.act(latent, state["carry"], is_first, mode, video)
+        # The policy runs in float32 whatever `precision` is: at the driver's few envs a step is bound by
+        # overhead, and autocast would cast every weight to bf16 again at each call (docs/benchmarks.md).
+        embed = self.wm.encoder(data)
+        latent = self.wm.rssm.obs_step(state["latent"], state["action"], embed, data["is_first"],
+                                       any_first=bool(is_first.any()))
+        outputs, carry = self.act(latent, state["carry"], is_first, mode, video)
         action = outputs["action"].float()
         numpy = {k: v.float().cpu().numpy() for k, v in outputs.items()}
         return numpy, {"latent": latent, "action": action, "carry": carry}

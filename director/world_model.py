@@ -197,12 +197,15 @@ class RSSM(nn.Module):
         embed_in = self.obs_out.partial(embed, self.deter, self.deter + embed.shape[-1], bias=True)
         return action_in, embed_in
 
-    def _post_step(self, prev: State, init: State, is_first: torch.Tensor, action_in: torch.Tensor,
+    def _post_step(self, prev: State, init: State | None, is_first: torch.Tensor, action_in: torch.Tensor,
                    embed_in: torch.Tensor, sample: bool) -> State:
-        """One posterior step from projected inputs; at `is_first` the previous state is `init`."""
-        keep = 1.0 - is_first.float()
-        deter = prev["deter"] * _expand(keep, prev["deter"]) + init["deter"] * _expand(1.0 - keep, init["deter"])
-        stoch = prev["stoch"] * _expand(keep, prev["stoch"]) + init["stoch"] * _expand(1.0 - keep, init["stoch"])
+        """One posterior step from projected inputs; at `is_first` the previous state is `init`
+        (None: no row starts an episode)."""
+        deter, stoch = prev["deter"], prev["stoch"]
+        if init is not None:
+            keep = 1.0 - is_first.float()
+            deter = deter * _expand(keep, deter) + init["deter"] * _expand(1.0 - keep, init["deter"])
+            stoch = stoch * _expand(keep, stoch) + init["stoch"] * _expand(1.0 - keep, init["stoch"])
         stoch = stoch.reshape(*stoch.shape[:-2], -1)
         x = self.img_in.activate(self.img_in.partial(stoch.to(action_in.dtype), 0, stoch.shape[-1], False)
                                  + action_in)
@@ -212,13 +215,18 @@ class RSSM(nn.Module):
         return {"deter": deter, "stoch": self._sample(logit, sample), "logit": logit}
 
     def obs_step(self, prev: State, action: torch.Tensor, embed: torch.Tensor,
-                 is_first: torch.Tensor, sample: bool = True, init: State | None = None) -> State:
+                 is_first: torch.Tensor, sample: bool = True, init: State | None = None,
+                 any_first: bool = True) -> State:
         """Posterior step (s_{t-1}, a_{t-1}, e_t) -> s_t; at `is_first` the previous state is the initial
         state and the action zero. The posterior's deter is the prior's: the GRU step from (s_{t-1}, a_{t-1}).
 
-        `init` is the initial state for this batch, if the caller already has it.
+        `init` is the initial state for this batch, if the caller already has it; `any_first=False`
+        tells that no row starts an episode, so the initial state is not needed (the policy knows it
+        from the host's `is_first`).
         """
-        init = self.initial_state(is_first.shape) if init is None else init
+        if any_first and init is None:
+            init = self.initial_state(is_first.shape)
+        init = init if any_first else None
         action_in, embed_in = self._project_inputs(action, embed, is_first)
         return self._post_step(prev, init, is_first, action_in, embed_in, sample)
 
