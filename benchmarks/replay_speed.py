@@ -1,4 +1,4 @@
-"""Throughput of `Replay.sample` (spec §5): batches of [16, 64, ...] per second.
+"""Throughput of `Replay.sample`: batches of [16, 64, ...] per second.
 
 Fills an in-memory replay with 200 episodes of 500 steps (random uint8 images 64x64x3,
 action [5], reward and flags) and samples for about 10 s. Each batch copies

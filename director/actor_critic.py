@@ -1,4 +1,5 @@
-"""Imagination actor-critic (spec §4): critics with slow targets, λ-returns, normalisers, entropy.
+"""Imagination actor-critic (paper eqs. 9-12, docs/algorithm.md §7): critics with slow targets, λ-returns,
+normalisers, entropy.
 
 Trajectories are time-major dicts: states `deter [L+1, N, D]`, `stoch [L+1, N, S, C]`
 (plus `goal` for the worker), `action [L+1, N, ...]` (the action taken at each state),
@@ -20,7 +21,7 @@ from director.optim import AutoAdapt, Optimizer
 
 
 def lambda_return(reward: torch.Tensor, value: torch.Tensor, disc: torch.Tensor, lam: float) -> torch.Tensor:
-    """λ-returns (spec §4.1): reward, disc [L, N], value [L+1, N] -> R [L, N].
+    """λ-returns (eq. 10, algorithm.md §7.1): reward, disc [L, N], value [L+1, N] -> R [L, N].
 
     R_L = v_L;  R_t = r_t + disc_t·((1 − λ)·v_{t+1} + λ·R_{t+1}),  disc_t = γ·cont_{t+1}.
     """
@@ -33,7 +34,7 @@ def lambda_return(reward: torch.Tensor, value: torch.Tensor, disc: torch.Tensor,
 
 
 class VFunction(nn.Module):
-    """A state-value critic for one reward, with a slow target network (spec §4.1).
+    """A state-value critic for one reward, with a slow target network (eq. 11, algorithm.md §7.1).
 
     The slow-target counter is a Python int (kept in the module's extra state), so deciding
     whether to copy needs no device sync.
@@ -98,7 +99,7 @@ class VFunction(nn.Module):
 
     @torch.no_grad()
     def _update_slow(self) -> bool:
-        """Copies at critic updates 1, 101, 201, ... (spec §4.1); returns whether it copied."""
+        """Copies at critic updates 1, 101, 201, ... (algorithm.md §7.1); returns whether it copied."""
         copy = self.updates < 0 or self.updates >= self.slow_every
         if copy:
             for target, source in zip(self.target_net.parameters(), self.net.parameters()):
@@ -109,10 +110,10 @@ class VFunction(nn.Module):
 
 
 class ImagActorCritic(nn.Module):
-    """An actor trained on imagined trajectories against several critics (spec §4.2).
+    """An actor trained on imagined trajectories against several critics (eq. 12, algorithm.md §7.2).
 
     `act_shape` is the action's shape: (A,) for env actions, (8, 8) for the
-    manager's codes. `discrete` picks the one-hot or the Normal actor; `grad`
+    manager's skills. `discrete` picks the one-hot or the Normal actor; `grad`
     is 'reinforce' or 'backprop'.
     """
 
@@ -134,7 +135,7 @@ class ImagActorCritic(nn.Module):
         self.retnorms = nn.ModuleDict({k: Normalize(**config.retnorm.to_dict()) for k in self.scales})
         self.scorenorms = nn.ModuleDict({k: Normalize(**config.scorenorm.to_dict()) for k in self.scales})
         self.advnorm = Normalize(**config.advnorm.to_dict())
-        # Entropy (spec §4.4): per-dimension scales over the action shape without the class axis
+        # Entropy (algorithm.md §7.4): per-dimension scales over the action shape without the class axis
         # for discrete actions, over the action dims for continuous ones.
         self.perdim = config.actent_perdim and (len(self.act_shape) > 1 if discrete else True)
         self.ent_shape = (self.act_shape[:-1] if discrete else self.act_shape) if self.perdim else ()
@@ -148,7 +149,7 @@ class ImagActorCritic(nn.Module):
         self.opt = Optimizer("actor", self.actor, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
 
     def policy(self, state: dict[str, torch.Tensor]):
-        """The action distribution at `state` (inputs are stop-gradiented, spec §3.3)."""
+        """The action distribution at `state` (inputs are stop-gradiented, algorithm.md §4)."""
         return self.actor(nets.concat_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
 
     def update(self, traj: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -166,7 +167,7 @@ class ImagActorCritic(nn.Module):
             score = self.scorenorms[name](ret_n - base_n)
             metrics.update(_stats(f"{name}_score", score))
             total = total + self.scales[name] * score
-        adv = self.advnorm(total)  # weighted sum, then EMA mean/std (spec §4.2 step 3)
+        adv = self.advnorm(total)  # weighted sum, then EMA mean/std (algorithm.md §7.2)
         metrics.update(_stats("adv", adv))
         loss, actor_metrics = self._actor_loss(traj, adv)
         metrics.update(actor_metrics)

@@ -61,7 +61,7 @@ OPTIONS = {"steps": 10, "seconds": 60.0, "warmup": 2, "policy-steps": 200, "peak
 
 def synthetic_batch(obs_space: gym.spaces.Dict, act_space: ActionSpace, batch: int, length: int,
                     rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """A replay-shaped batch `{key: [B, T, ...]}` for the given spaces (spec §5 layout).
+    """A replay-shaped batch `{key: [B, T, ...]}` for the given spaces (the replay's layout).
 
     Observation keys (except `log_*`) get random values within their Box bounds
     (uint8 images uniform over 0..255, float vectors standard normal clipped to

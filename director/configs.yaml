@@ -1,7 +1,7 @@
 # Configuration of director.
 #
-# `defaults` holds every value of the reference implementation (spec §0, the
-# paper's Table F.1). Presets below are applied in the order given on the
+# `defaults` holds the values of the reference implementation (the paper's
+# Table F.1 and the values its code uses). Presets below are applied in the order given on the
 # command line (`--configs a b`), then `--key.sub value` overrides. Keys inside
 # a preset may be regular expressions over dotted paths (`.*\.units: 64`);
 # every key must exist in `defaults` and every value must have its type.
@@ -59,7 +59,7 @@ defaults:
     log_keys_mean: '^$'
     log_keys_max: '^$'
 
-  # World model (spec §1).
+  # World model (docs/algorithm.md §1).
   rssm: {units: 1024, deter: 1024, stoch: 32, classes: 32, act: elu, norm: layer, initial: learned2, unimix: 0.0}
   encoder: {cnn_keys: '.*', mlp_keys: '.*', cnn_depth: 64, cnn_kernels: [4, 4, 4, 4], mlp_layers: 4, mlp_units: 512, act: elu, norm: layer}
   decoder: {cnn_keys: '.*', mlp_keys: '.*', cnn_depth: 64, cnn_kernels: [5, 5, 6, 6], mlp_layers: 4, mlp_units: 512, act: elu, norm: layer}
@@ -71,7 +71,7 @@ defaults:
   wmkl_balance: 0.8
   transform_rewards: 'off'  # off | sign | tanh | symlog, applied to every reward the agent sees
 
-  # Actor-critic (spec §4), shared by worker, manager and the flat Dreamer.
+  # Actor-critic (docs/algorithm.md §7), shared by worker, manager and the flat Dreamer.
   actor: {layers: 4, units: 512, act: elu, norm: layer, minstd: 0.03, maxstd: 1.0, outscale: 0.1, unimix: 0.01}
   critic: {layers: 4, units: 512, act: elu, norm: layer, dist: symlog, outscale: 0.1}
   actor_opt: {lr: 1.0e-4, eps: 1.0e-6, clip: 100.0, wd: 1.0e-2, wd_pattern: kernel}
@@ -94,7 +94,7 @@ defaults:
   retnorm: {impl: std, decay: 0.999, max: 100.0}
   scorenorm: {impl: 'off', decay: 0.99, max: 1.0e+8}
 
-  # Hierarchy (spec §2, §3).
+  # Hierarchy (docs/algorithm.md §2-§6).
   env_skill_duration: 8
   train_skill_duration: 8
   reset_goal_clock: true     # reference: false (global clock); see docs/configs.md
@@ -155,7 +155,7 @@ bench_medium:
   decoder.cnn_keys: 'image'
   decoder.mlp_keys: '$^'
 
-# Tiny, for tests (spec §7.4; deter stays 1024 as in the reference).
+# Tiny, for tests (deter stays 1024 as in the reference's debug preset).
 debug:
   threads: 1
   env: {length: 100, restart: false, amount: 2, parallel: none}
@@ -170,7 +170,7 @@ debug:
   '.*\.wd': 0.0
 
 # ---------------------------------------------------------------------------
-# Suites (spec §7.4).
+# Suites (docs/envs.md).
 
 pinpad:
   task: pinpad_five

@@ -1,7 +1,7 @@
-"""Output distributions of every network head (spec §1.1 "DistLayer").
+"""Output distributions of every network head (docs/algorithm.md §1.1).
 
 All distribution parameters, log-probabilities and entropies are float32, whatever the compute dtype of
-the network that produced them (spec §1.8). Layouts: a distribution over an event of shape `E` built
+the network that produced them (algorithm.md §1.7). Layouts: a distribution over an event of shape `E` built
 from parameters `[..., *E]` has batch shape `[...]`; `log_prob` and `entropy` return `[...]`.
 """
 
@@ -17,12 +17,12 @@ DIST_NAMES = ("mse", "symlog", "binary", "onehot", "normal")
 
 
 def symlog(x: torch.Tensor) -> torch.Tensor:
-    """sign(x)·ln(1 + |x|) (spec §1.1)."""
+    """sign(x)·ln(1 + |x|)."""
     return torch.sign(x) * torch.log1p(torch.abs(x))
 
 
 def symexp(x: torch.Tensor) -> torch.Tensor:
-    """sign(x)·(e^|x| − 1), the inverse of `symlog` (spec §1.1)."""
+    """sign(x)·(e^|x| − 1), the inverse of `symlog`."""
     return torch.sign(x) * torch.expm1(torch.abs(x))
 
 
@@ -48,7 +48,7 @@ def mode_onehot(logits: torch.Tensor) -> torch.Tensor:
 
 
 def unimix_probs(logits: torch.Tensor, unimix: float) -> torch.Tensor:
-    """(1 − u)·softmax(logits) + u/n over the last axis (spec §1.1 unimix); the softmax when u = 0."""
+    """(1 − u)·softmax(logits) + u/n over the last axis (unimix); the softmax when u = 0."""
     probs = torch.softmax(logits, -1)
     return (1.0 - unimix) * probs + unimix / logits.shape[-1] if unimix > 0.0 else probs
 
@@ -66,12 +66,12 @@ def sample_onehot(probs: torch.Tensor) -> torch.Tensor:
 
 
 def straight_through_onehot(probs: torch.Tensor) -> torch.Tensor:
-    """Straight-through sample (spec §1.1): value exactly one-hot, gradient w.r.t. `probs` the identity."""
+    """Straight-through sample (algorithm.md §1.1): value exactly one-hot, gradient w.r.t. `probs` the identity."""
     return sample_onehot(probs.detach()) + (probs - probs.detach())
 
 
 class OneHotDist:
-    """Categorical over the last axis of `logits [..., n]`, one-hot valued (spec §1.1 `onehot`).
+    """Categorical over the last axis of `logits [..., n]`, one-hot valued (`onehot`).
 
     With `event_dims=2` (logits `[..., S, n]`) the S categoricals are independent and `log_prob` / `entropy`
     sum over them. `unimix` mixes the softmax with the uniform: probs = (1 − u)·softmax + u/n.
@@ -117,17 +117,12 @@ class OneHotDist:
     def entropy(self) -> torch.Tensor:
         return _sum_event(self.entropy_per_dim(), self.event_dims - 1)
 
-    def kl(self, other: OneHotDist) -> torch.Tensor:
-        """KL(self ‖ other), summed over the independent categoricals: [...]."""
-        kl = (self.probs * (self.logits - other.logits)).sum(-1)
-        return _sum_event(kl, self.event_dims - 1)
-
 
 def kl_onehot(post_logits: torch.Tensor, prior_logits: torch.Tensor, event_dims: int = 2) -> torch.Tensor:
     """KL(post ‖ prior) of independent categoricals given logits `[..., S, n]` (float32), summed over S.
 
-    `event_dims` counts the class axis: 2 for `[..., S, n]` latents (RSSM, goal codes), 1 for `[..., n]`.
-    Balancing (spec §1.7) is the caller's: detach one side before calling.
+    `event_dims` counts the class axis: 2 for `[..., S, n]` latents (RSSM, skills), 1 for `[..., n]`.
+    Balancing (algorithm.md §1.5) is the caller's: detach one side before calling.
     """
     post = torch.log_softmax(post_logits.float(), -1)
     prior = torch.log_softmax(prior_logits.float(), -1)
@@ -136,7 +131,7 @@ def kl_onehot(post_logits: torch.Tensor, prior_logits: torch.Tensor, event_dims:
 
 
 class MSEDist:
-    """Deterministic "distribution" (spec §1.1 `mse`): mode = mean = pred; log_prob = −Σ_event (pred − x)²."""
+    """Deterministic "distribution" (`mse`): mode = mean = pred; log_prob = −Σ_event (pred − x)²."""
 
     def __init__(self, pred: torch.Tensor, event_dims: int = 0):
         self.pred = pred.float()
@@ -154,7 +149,7 @@ class MSEDist:
 
 
 class SymlogDist:
-    """MSE in symlog space (spec §1.1 `symlog`): mode = mean = symexp(pred);
+    """MSE in symlog space (`symlog`): mode = mean = symexp(pred);
     log_prob(x) = −Σ_event (pred − symlog x)². No two-hot discretisation."""
 
     def __init__(self, pred: torch.Tensor, event_dims: int = 0):
@@ -190,7 +185,7 @@ class _TorchBacked:
 
 
 class BernoulliDist(_TorchBacked):
-    """Bernoulli with `logits [..., *E]` (spec §1.1 `binary`), independent over the last `event_dims` axes."""
+    """Bernoulli with `logits [..., *E]` (`binary`), independent over the last `event_dims` axes."""
 
     def __init__(self, logits: torch.Tensor, event_dims: int = 0):
         self.base = Bernoulli(logits=logits.float(), validate_args=False)
@@ -205,7 +200,7 @@ class BernoulliDist(_TorchBacked):
 
 
 class NormalDist(_TorchBacked):
-    """Bounded Gaussian policy (spec §1.1 `normal`, §4.5), independent over the last axis `[..., A]`.
+    """Bounded Gaussian policy (`normal`, algorithm.md §7.5), independent over the last axis `[..., A]`.
 
     mean = tanh(mean_raw), std = (maxstd − minstd)·σ(std_raw) + minstd. Samples are not squashed.
     """
@@ -248,7 +243,7 @@ def variance_scaling_(weight: torch.Tensor, scale: float) -> torch.Tensor:
 
 
 class DistHead(nn.Module):
-    """Output layer (spec §1.1 DistLayer): features [..., in_dim] -> distribution with event `shape`.
+    """Output layer (algorithm.md §1.1): features [..., in_dim] -> distribution with event `shape`.
 
     A Linear with bias to prod(shape) outputs (VarianceScaling(outscale) kernel, zero bias), reshaped to
     `[..., *shape]`, cast to float32. `normal` adds a Glorot-initialised Linear for the std.
@@ -297,7 +292,7 @@ def normal_entropy(std: float) -> float:
 
 def entropy_bounds(dist: str, shape: tuple | int, minstd: float = 0.1, maxstd: float = 1.0,
                    perdim: bool = False) -> tuple[float, float]:
-    """(lo, hi) for entropy normalisation ent_n = (ent − lo)/(hi − lo) (spec §1.1 minent/maxent, §4.4).
+    """(lo, hi) for entropy normalisation ent_n = (ent − lo)/(hi − lo) (algorithm.md §7.4).
 
     onehot: total (0, prod(shape[:-1])·ln n); per categorical (0, ln n).
     normal: total (A·H(N(0, minstd)), A·H(N(0, maxstd))); per dimension without the factor A.

@@ -1,11 +1,11 @@
-"""Goal autoencoder (spec §2): a VAE over the world model's deterministic states.
+"""Goal autoencoder: a VAE over the world model's deterministic states (paper eq. 4, docs/algorithm.md §2).
 
-The encoder q(z | g) maps a deter vector g [..., D] to `skill_shape` (8×8)
+The encoder q(z | g) maps a deter vector g [..., D] to a skill z: `skill_shape` (8×8)
 independent one-hot categoricals (straight-through samples, no unimix); the
-decoder maps a flattened code [..., 64] back to a deter vector (MSE, no tanh)
+decoder maps a flattened skill [..., 64] back to a deter vector (MSE, no tanh)
 and does not see the current state. The prior is uniform. The manager picks
-codes; the decoder turns them into goals; the reconstruction error of a state
-is the exploration reward.
+skills; the decoder turns them into goals; the reconstruction error of a state
+is the exploration reward (eq. 6).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ class GoalAutoencoder(nn.Module):
         super().__init__()
         e, d = config.goal_encoder, config.goal_decoder
         if e.dist != "onehot":
-            raise ValueError(f"goal_encoder.dist must be onehot (discrete codes), got '{e.dist}'; "
+            raise ValueError(f"goal_encoder.dist must be onehot (discrete skills), got '{e.dist}'; "
                              "use the no_goal_ae preset for continuous goals")
         self.skill_shape = tuple(config.skill_shape)
         if len(self.skill_shape) != 2:
@@ -51,19 +51,19 @@ class GoalAutoencoder(nn.Module):
         return self.enc(goal.float())
 
     def decode(self, skill: torch.Tensor) -> torch.Tensor:
-        """Code [..., 8, 8] -> goal [..., D] (the decoder's mode)."""
+        """Skill [..., 8, 8] -> goal [..., D] (the decoder's mode)."""
         return self.dec(skill.reshape(*skill.shape[:-2], -1)).mode()
 
     def prior(self, shape: tuple) -> OneHotDist:
-        """The uniform prior over codes, batch `shape`."""
-        return OneHotDist(torch.zeros(*shape, *self.skill_shape), event_dims=2)
+        """The uniform prior over skills, batch `shape`."""
+        return OneHotDist(torch.zeros(*shape, *self.skill_shape, device=self.kl_adapt.scale.device), event_dims=2)
 
     def kl(self, dist: OneHotDist) -> torch.Tensor:
         """KL(q || uniform) = Σ_latents (Σ_c p ln p + ln C); 0 for uniform, L·ln C for one-hot."""
         return kl_onehot(dist.logits, torch.zeros_like(dist.logits))
 
     def loss(self, goal: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """VAE loss on goals [N, D] (spec §2): mean(Σ_i (dec(z)_i − g_i)² + β·KL), z ~ q(z | g)."""
+        """VAE loss on goals [N, D] (eq. 4): mean(Σ_i (dec(z)_i − g_i)² + β·KL), z ~ q(z | g)."""
         goal = goal.detach().float()
         dist = self.encode(goal)
         rec = -self.dec(dist.rsample().reshape(*goal.shape[:-1], -1)).log_prob(goal)
@@ -84,8 +84,8 @@ class GoalAutoencoder(nn.Module):
         return metrics
 
     def expl_reward(self, deter: torch.Tensor) -> torch.Tensor:
-        """Exploration reward of states [..., D] (spec §3.4, `adver`): error of their reconstruction
-        through a *sampled* code, averaged over the D dimensions (the VAE loss sums)."""
+        """Exploration reward of states [..., D] (eq. 6, `adver`): error of their reconstruction
+        through a *sampled* skill, averaged over the D dimensions (the VAE loss sums)."""
         deter = deter.float()
         dist = self.encode(deter)
         recon = self.decode(dist.sample())

@@ -1,4 +1,4 @@
-"""Goal rewards: how well a state f reaches a goal g (spec §3.4, paper appendix C).
+"""Goal rewards: how well a state f reaches a goal g (paper eq. 8 and appendix C, docs/algorithm.md §5).
 
 Every function takes the goals and states of an imagined trajectory,
 `goal [L+1, N, D]` (the goal *active at* each step) and `deter [L+1, N, D]`, and
@@ -37,8 +37,8 @@ def normed_inner(g, f):
     return ((g / gnorm) * (f / gnorm)).sum(-1)
 
 
-def norm(g, f):
-    return -(g - f).norm(dim=-1)
+def neg_distance(g, f):
+    return -(g - f).norm(dim=-1)  # the paper's L2Norm, the reference's `norm`
 
 
 def squared(g, f):
@@ -64,7 +64,7 @@ def cosine_frac(g, f):
 
 
 def epsilon(g, f):
-    return ((g - f).mean(-1) < 1e-3).float()  # signed mean, as in the reference (spec §3.4 quirk)
+    return ((g - f).mean(-1) < 1e-3).float()  # signed mean, as in the reference (algorithm.md §10)
 
 
 # Rewards comparing goal_t and deter_t.
@@ -75,7 +75,7 @@ STEPWISE: dict[str, Callable] = {
     "normed_inner": normed_inner,
     "normed_inner_clip": lambda g, f: normed_inner(g, f).clamp(-1, 1),
     "normed_inner_clip_pos": lambda g, f: normed_inner(g, f).clamp(0, 1),
-    "norm": norm,
+    "norm": neg_distance,
     "squared": squared,
     "normed_squared": normed_squared,
     "dir": direction,
@@ -110,7 +110,7 @@ def goal_reward(name: str, goal: torch.Tensor, deter: torch.Tensor, skill: torch
         return ((prev / _norm(prev)) * (f[1:] - f[:-1])).sum(-1)
     if autoencoder is None or skill is None:
         raise ValueError(f"goal_reward '{name}' needs the goal autoencoder and the skills")
-    dist = autoencoder.encode(g[1:])  # uses the goal, not the state (spec §3.4)
+    dist = autoencoder.encode(g[1:])  # uses the goal, not the state (algorithm.md §5)
     code = skill[1:].float()
     if name == "enclogprob":
         return dist.log_prob(code)

@@ -185,7 +185,7 @@ class Director(LatentAgent):
                 metrics[f"reward_{key}_mean"] = traj[f"reward_{key}"].mean()
         return metrics
 
-    # --- report (algorithm.md §9) -----------------------------------------
+    # --- report (algorithm.md §3) -----------------------------------------
     @torch.no_grad()
     def report(self, batch) -> dict[str, Any]:
         data = self.preprocess(batch)

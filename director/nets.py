@@ -1,8 +1,8 @@
-"""Network building blocks (spec §1.1, §1.3, §1.4, §1.5).
+"""Network building blocks (docs/algorithm.md §1.1, §1.3, §1.4).
 
 Everything is batch-major with any number of leading dims; vectors are `[..., D]` and images are
 channels-last `[..., H, W, C]` as observations are. Convolutions run on channels-last memory. Nothing
-forces a dtype except the distribution heads and the decoder mean, which are float32 (spec §1.8), so
+forces a dtype except the distribution heads and the decoder mean, which are float32 (algorithm.md §1.7), so
 the modules run under `torch.autocast`.
 """
 
@@ -17,7 +17,7 @@ from director.dists import DistHead
 
 ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh, "none": nn.Identity}
 NORMS = ("layer", "none")
-NORM_EPS = 1e-3  # spec §1.1
+NORM_EPS = 1e-3  # the reference's layer-norm ε
 
 
 def get_act(name: str) -> nn.Module:
@@ -27,14 +27,14 @@ def get_act(name: str) -> nn.Module:
 
 
 class LayerNorm(nn.LayerNorm):
-    """Normalises each vector over the last axis, eps 1e-3, learnable scale 1 / offset 0 (spec §1.1)."""
+    """Normalises each vector over the last axis, eps 1e-3, learnable scale 1 / offset 0."""
 
     def __init__(self, size: int):
         super().__init__(size, eps=NORM_EPS)
 
 
 class ChannelNorm(nn.Module):
-    """Per-pixel layer norm of a conv map [N, C, H, W] over its C channels (spec §1.1), eps 1e-3."""
+    """Per-pixel layer norm of a conv map [N, C, H, W] over its C channels, eps 1e-3."""
 
     def __init__(self, channels: int):
         super().__init__()
@@ -67,7 +67,7 @@ def glorot_(layer: nn.Module) -> nn.Module:
 
 
 class Dense(nn.Module):
-    """[..., in_dim] -> [..., units]: Linear (bias only when norm is 'none'), norm, activation (spec §1.1)."""
+    """[..., in_dim] -> [..., units]: Linear (bias only when norm is 'none'), norm, activation."""
 
     def __init__(self, in_dim: int, units: int, act: str = "elu", norm: str = "layer"):
         super().__init__()
@@ -82,7 +82,7 @@ class Dense(nn.Module):
 
 class MLP(nn.Module):
     """[..., in_dim] -> `layers` × Dense(units) -> DistHead(shape, dist), or the features [..., units]
-    when `shape` is None (spec §1.1 MLP). `dist_kwargs` go to DistHead (unimix, minstd, maxstd).
+    when `shape` is None. `dist_kwargs` go to DistHead (unimix, minstd, maxstd).
     `out_dim` is the feature size (units, or in_dim when layers = 0)."""
 
     def __init__(self, in_dim: int, shape: tuple | int | None, layers: int, units: int, act: str = "elu",
@@ -103,7 +103,7 @@ class MLP(nn.Module):
 
 
 def concat_inputs(values: dict[str, torch.Tensor], keys: list[str], ref: str | None = None) -> torch.Tensor:
-    """Concatenates `values[k]` for k in `keys` along the last axis (spec §1.1 "Input").
+    """Concatenates `values[k]` for k in `keys` along the last axis.
 
     Entries with more dims than `values[ref]` (default: the first key) are flattened to its rank, e.g.
     deter [B, T, 1024] + stoch [B, T, 32, 32] -> [B, T, 2048]; all are cast to the reference's dtype.
@@ -128,7 +128,7 @@ def _conv_size(size: int, kernel: int) -> int:
 
 
 class ConvEncoder(nn.Module):
-    """Images [..., H, W, C] (float, channels-last) -> features [..., out_dim] (spec §1.3 "simple" CNN).
+    """Images [..., H, W, C] (float, channels-last) -> features [..., out_dim] (algorithm.md §1.4).
 
     len(kernels) convs, stride 2, VALID padding, channels depth·2^i, no bias before the norm, per-pixel
     channel norm, activation. 64×64 at depth 64: 64 -> 31 -> 14 -> 6 -> 2, out_dim = 2·2·512 = 2048.
@@ -184,7 +184,7 @@ class PointConvTranspose2d(nn.ConvTranspose2d):
 
 
 class ConvDecoder(nn.Module):
-    """Features [..., in_dim] -> image mean [..., H, W, C] in [0, 1], float32 (spec §1.5 "simple" CNN).
+    """Features [..., in_dim] -> image mean [..., H, W, C] in [0, 1], float32 (algorithm.md §1.4).
 
     No dense projection: the vector is a 1×1×in_dim map fed to transposed convs, stride 2, VALID padding
     (kernels 5, 5, 6, 6: 1 -> 5 -> 13 -> 30 -> 64), channels depth·2^(len−2) halved per layer, each with
@@ -223,7 +223,7 @@ class ConvDecoder(nn.Module):
 
 
 class NormGRUCell(nn.Module):
-    """Layer-normalised GRU of the RSSM (spec §1.4): x [..., in_dim], deter [..., size] -> deter [..., size].
+    """Layer-normalised GRU of the RSSM (algorithm.md §1.3): x [..., in_dim], deter [..., size] -> deter [..., size].
 
     z = LN(W·concat(deter, x)) with one bias-free Linear to 3·size and one LN over all 3·size outputs,
     split (reset, cand, update); reset = σ(r); cand = tanh(reset ⊙ c); update = σ(u − 1);

@@ -1,4 +1,4 @@
-"""EMA normalisation of returns, advantages and scores (spec §4.3)."""
+"""EMA normalisation of returns, advantages and scores (docs/algorithm.md §7.3)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ NORM_IMPLS = ("mean_std", "std", "off")
 
 
 class Normalize(nn.Module):
-    """Scalar EMA statistics in float64 over all elements of x, with bias correction (spec §4.3).
+    """Scalar EMA statistics in float64 over all elements of x, with bias correction.
 
     update: step += 1; μ ← d·μ + (1−d)·mean(x); q ← d·q + (1−d)·mean(x²).
     transform: c = 1 − d^step, μ̂ = μ/c, var = q/c − μ̂², s = 1/max(sqrt(var), 1/max);

@@ -1,4 +1,4 @@
-"""Optimiser wrapper (spec §1.8) and adaptive loss scales (spec §1.9)."""
+"""Optimiser wrapper and adaptive loss scales (docs/algorithm.md §1.6)."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def _collect_params(params_or_modules) -> list[nn.Parameter]:
 
 
 class Optimizer:
-    """Adam (β 0.9, 0.999) with global-norm clipping and decoupled weight decay on kernels (spec §1.8).
+    """Adam (β 0.9, 0.999) with global-norm clipping and decoupled weight decay on kernels (algorithm.md §1.6).
 
     `step(loss)` computes the gradients of the float32 scalar `loss` w.r.t. this optimiser's parameters only
     (other modules' `.grad` stay untouched), clips their global norm at `clip`, and — only when the loss and
@@ -106,7 +106,7 @@ class Optimizer:
 
 
 class AutoAdapt(nn.Module):
-    """Adaptive, non-trainable scale of a regulariser (spec §1.9), e.g. the KL or entropy coefficient.
+    """Adaptive, non-trainable scale of a regulariser (algorithm.md §1.6), e.g. the KL or entropy coefficient.
 
     `forward(reg [..., *shape])` optionally updates the scale from the mean of `reg` over its leading axes,
     then returns (sg(scale)·reg, or −sg(scale)·reg when `inverse`; same shape as reg) and metrics
@@ -122,7 +122,7 @@ class AutoAdapt(nn.Module):
         self.shape = tuple(shape)
         self.target, self.min, self.max, self.vel, self.thres = target, min, max, vel, thres
         self.inverse, self.impl = inverse, impl
-        initial = scale if impl == "fixed" else 1.0  # mult/prop start at ones (spec §1.9)
+        initial = scale if impl == "fixed" else 1.0  # mult/prop start at ones
         self.register_buffer("scale", torch.full(self.shape, float(initial)))
 
     @torch.no_grad()

@@ -1,4 +1,4 @@
-"""Chunked sequence replay of whole episodes, bounded in steps, persisted on disk (spec §5).
+"""Chunked sequence replay of whole episodes, bounded in steps, persisted on disk (docs/algorithm.md §9.1).
 
 The driver calls `add(transition, worker)` once per env per step. Each worker has an
 ongoing buffer of transitions that is cleared on `is_first`; when `is_last` arrives the
@@ -43,7 +43,7 @@ Signature = dict[str, tuple[tuple[int, ...], np.dtype]]  # key -> (shape of one 
 
 
 class Replay:
-    """Whole-episode replay sampled in fixed-length chunks (spec §5, FixedLength + CkptRAMStore).
+    """Whole-episode replay sampled in fixed-length chunks (algorithm.md §9.1).
 
     Stored per episode: every key of the transitions except `log_*` (e.g. `image` uint8
     [L, H, W, C], `reward` float32 [L], `is_first`/`is_last`/`is_terminal` bool [L], `action`
@@ -62,7 +62,7 @@ class Replay:
         self.directory = pathlib.Path(directory) if directory is not None else None
         self.capacity = int(capacity)
         self.chunk = int(chunk)
-        # Start-index range offsets (spec §5): [low, L - T + 1 + high) before clipping.
+        # Start-index range offsets: [low, L - T + 1 + high) before clipping.
         self._start_low = -int(round(prio_starts * self.chunk))
         self._start_high = int(round(prio_ends * self.chunk))
         self._rng = np.random.default_rng(seed)
@@ -93,7 +93,7 @@ class Replay:
             if flag not in step:
                 raise KeyError(f"replay transition lacks '{flag}'; got keys {sorted(step)}")
         if bool(step["is_first"]) or worker not in self._ongoing:
-            self._ongoing[worker] = []  # spec §5: the ongoing buffer is cleared on is_first
+            self._ongoing[worker] = []  # the ongoing buffer is cleared on is_first
         buffer = self._ongoing[worker]
         if buffer and buffer[0].keys() != step.keys():
             raise ValueError(f"replay transition of worker {worker} has keys {sorted(step)} but earlier "
@@ -111,7 +111,7 @@ class Replay:
                    if not key.startswith("log_")}
         length = _episode_length(episode)
         if length < self.chunk:
-            self.dropped_short += 1  # spec §5: shorter than the chunk -> dropped entirely
+            self.dropped_short += 1  # shorter than the chunk -> dropped entirely
             return
         self._check_signature(episode, "episode")
         if self.directory is not None:
@@ -124,7 +124,7 @@ class Replay:
         self._episodes.append(episode)
         self._lengths.append(length)
         self.steps += length
-        # spec §5: FIFO eviction of whole episodes beyond capacity, at least one kept.
+        # FIFO eviction of whole episodes beyond capacity, at least one kept.
         drop = 0
         while self.steps > self.capacity and len(self._episodes) - drop > 1:
             self.steps -= self._lengths[drop]
@@ -145,7 +145,7 @@ class Replay:
     # ------------------------------------------------------------------ sampling
 
     def sample(self, batch: int, out: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-        """Returns `{key: [B, T, ...]}` chunks of complete episodes (spec §5).
+        """Returns `{key: [B, T, ...]}` chunks of complete episodes.
 
         `out` optionally gives the arrays to fill (e.g. views of pinned memory), with the
         shapes and dtypes of a previous result; otherwise new arrays are allocated.
@@ -154,7 +154,7 @@ class Replay:
             raise RuntimeError("replay holds no complete episode yet; add episodes (at least "
                                f"{self.chunk} steps long) before sampling")
         length = self.chunk
-        # spec §5: episode uniform over episodes, then start uniform over the boosted range, clipped.
+        # Episode uniform over episodes, then start uniform over the boosted range, clipped.
         choice = self._rng.integers(0, len(self._episodes), size=batch).tolist()
         lengths = np.array([self._lengths[c] for c in choice])
         starts = self._rng.integers(self._start_low, lengths - length + 1 + self._start_high)

@@ -18,7 +18,7 @@ worker got where the manager asked.
 Goal strips: Director's report videos (`report/task_impl_<proposal>_image`
 and `eval/...`, written as `X/videos/<name>_<step>.mp4`) hold frames
 [T, 3H, S·W, C] whose rows are the decoded start state, the goal and the
-worker's imagined rollout for S samples side by side (spec §3.9). The latest
+worker's imagined rollout for S samples side by side (docs/algorithm.md §3). The latest
 video of each name becomes `X/viz/goals_<name>.png`: one row per sample,
 columns start | goal | rollout at a few evenly spaced times ending at the last.
 """

@@ -1,4 +1,4 @@
-"""World model (spec §1): encoder, RSSM, decoder, reward and continue heads, loss, report.
+"""World model (paper eq. 2, docs/algorithm.md §1): encoder, RSSM, decoder, reward and continue heads, loss, report.
 
 Batches are batch-major: observations `[B, T, ...]`, latent states are dicts
 `{deter [B, T, D], stoch [B, T, S, C], logit [B, T, S, C]}`. The action stored
@@ -24,7 +24,7 @@ State = dict[str, torch.Tensor]
 
 
 def preprocess(batch: dict[str, Any], device: torch.device) -> dict[str, torch.Tensor]:
-    """Numpy batch -> tensors on `device` (spec §1.2): uint8 images to [0, 1], the rest float32.
+    """Numpy batch -> tensors on `device` (algorithm.md §1.2): uint8 images to [0, 1], the rest float32.
 
     `cont = 1 - is_terminal` is added; `log_*` keys are dropped.
     """
@@ -44,14 +44,17 @@ def preprocess(batch: dict[str, Any], device: torch.device) -> dict[str, torch.T
 
 def select_keys(shapes: dict[str, tuple], cnn_pattern: str, mlp_pattern: str,
                 mlp_ranks: tuple[int, ...]) -> tuple[list[str], list[str]]:
-    """Keys for the CNN (rank 3) and the MLP (ranks in `mlp_ranks`); regexes match at the start (§1.3)."""
+    """Keys for the CNN (rank 3) and the MLP (ranks in `mlp_ranks`); regexes match at the start (algorithm.md §1.2)."""
     cnn = [k for k, s in shapes.items() if len(s) == 3 and re.match(cnn_pattern, k)]
     mlp = [k for k, s in shapes.items() if len(s) in mlp_ranks and re.match(mlp_pattern, k)]
     return cnn, mlp
 
 
 class MultiEncoder(nn.Module):
-    """Observations -> embedding: CNN over the image keys (stacked on channels) ++ MLP over vectors (§1.3)."""
+    """Observations -> embedding: CNN over the image keys (stacked on channels) ++ MLP over vectors.
+
+    docs/algorithm.md §1.4.
+    """
 
     def __init__(self, shapes: dict[str, tuple], config):
         super().__init__()
@@ -83,7 +86,10 @@ class MultiEncoder(nn.Module):
 
 
 class MultiDecoder(nn.Module):
-    """Features -> a distribution per observation key: sigmoid CNN for images, MSE MLP heads for vectors (§1.5)."""
+    """Features -> a distribution per observation key: sigmoid CNN for images, MSE MLP heads for vectors.
+
+    docs/algorithm.md §1.4.
+    """
 
     def __init__(self, shapes: dict[str, tuple], feat_dim: int, config):
         super().__init__()
@@ -114,7 +120,7 @@ class MultiDecoder(nn.Module):
 
 
 class RSSM(nn.Module):
-    """Recurrent state-space model with discrete latents (spec §1.4)."""
+    """Recurrent state-space model with discrete latents (algorithm.md §1.3)."""
 
     def __init__(self, deter: int, stoch: int, classes: int, units: int, act_dim: int, embed_dim: int,
                  act: str = "elu", norm: str = "layer", unimix: float = 0.0, initial: str = "learned2"):
@@ -128,7 +134,6 @@ class RSSM(nn.Module):
         self.img_stats = nets.glorot_(nn.Linear(units, stoch * classes))
         self.obs_out = nets.Dense(deter + embed_dim, units, act, norm)
         self.obs_stats = nets.glorot_(nn.Linear(units, stoch * classes))
-        self.initial_mode = initial
         self.initial = nn.Parameter(torch.zeros(deter), requires_grad=initial == "learned2")
 
     @property
@@ -139,7 +144,7 @@ class RSSM(nn.Module):
         return OneHotDist(logit, self.unimix, event_dims=2)
 
     def _sample(self, logit: torch.Tensor, sample: bool = True) -> torch.Tensor:
-        """Straight-through one-hot sample (or the mode) of logits [..., S, C] (spec §1.1).
+        """Straight-through one-hot sample (or the mode) of logits [..., S, C] (algorithm.md §1.1).
 
         The same as `OneHotDist(logit, unimix).rsample()` without computing log-probabilities, which the
         RSSM's samples do not need (the KL works on the logits).
@@ -225,7 +230,7 @@ def _stack(states: list[State], dim: int) -> State:
 
 def balance_stats(pred: torch.Tensor, target: torch.Tensor, loss: torch.Tensor, thres: float,
                   name: str) -> dict[str, torch.Tensor]:
-    """Losses and accuracies on positive/negative targets (spec §1.7); NaN when a class is absent."""
+    """Losses and accuracies on positive/negative targets; NaN when a class is absent."""
     pos, neg = (target > thres).float(), (target <= thres).float()
     correct = ((pred > thres) == (target > thres)).float()
 
@@ -238,12 +243,12 @@ def balance_stats(pred: torch.Tensor, target: torch.Tensor, loss: torch.Tensor, 
 
 
 class WorldModel(nn.Module):
-    """Encoder + RSSM + decoder + reward and continue heads, trained with the loss of spec §1.7."""
+    """Encoder + RSSM + decoder + reward and continue heads, trained with the loss of eq. 2 (algorithm.md §1.5)."""
 
     def __init__(self, config, obs_space, act_dim: int):
         super().__init__()
         shapes = {k: tuple(v.shape) for k, v in obs_space.items() if not k.startswith("log_")}
-        enc_shapes = {**shapes, "reward": (), "is_terminal": ()}  # '.*' also selects them (spec §1.3)
+        enc_shapes = {**shapes, "reward": (), "is_terminal": ()}  # '.*' also selects them (algorithm.md §1.2)
         self.encoder = MultiEncoder(enc_shapes, config.encoder)
         r = config.rssm
         self.rssm = RSSM(r.deter, r.stoch, r.classes, r.units, act_dim, self.encoder.out_dim, r.act, r.norm,
@@ -280,7 +285,7 @@ class WorldModel(nn.Module):
         cont_dist = self.heads["cont"](feat)
         losses["reward"] = -reward_dist.log_prob(data["reward"])
         losses["cont"] = -cont_dist.log_prob(data["cont"])
-        # KL balancing (spec §1.7): 0.8·KL(sg(post) || prior) + 0.2·KL(post || sg(prior)).
+        # KL balancing (algorithm.md §1.5): 0.8·KL(sg(post) || prior) + 0.2·KL(post || sg(prior)).
         b = self.kl_balance
         kl_value = kl_onehot(post["logit"], prior["logit"])
         kl_bal = b * kl_onehot(post["logit"].detach(), prior["logit"]) + \
@@ -321,7 +326,7 @@ class WorldModel(nn.Module):
 
     @torch.no_grad()
     def report(self, data: dict[str, torch.Tensor], autocast) -> dict[str, Any]:
-        """Loss metrics (no KL-scale update) and the open-loop video of spec §1.10."""
+        """Loss metrics (no KL-scale update) and the open-loop video (algorithm.md §1.8)."""
         with autocast():
             _, _, metrics = self.loss(data, update_kl=False)
             if not self.decoder.cnn_keys:
@@ -351,7 +356,7 @@ class WorldModel(nn.Module):
 
 def imagine(model: WorldModel, policy, start: State, is_terminal: torch.Tensor, horizon: int,
             discount: float) -> dict[str, torch.Tensor]:
-    """Rolls `policy` out in the model for `horizon` steps from `start` [N] (spec §3.3).
+    """Rolls `policy` out in the model for `horizon` steps from `start` [N] (algorithm.md §4).
 
     `policy(state, t) -> (action, extras)` is called on s_t for t = 0 .. H; extras
     (e.g. the goal in use) are stacked like the states. Returns a time-major trajectory

@@ -1,4 +1,4 @@
-"""Actor-critic (spec §4): λ-returns, weights, critic regression, slow critic, actor gradients, entropy."""
+"""Actor-critic (docs/algorithm.md §7): λ-returns, weights, critic regression, slow critic, actor gradients, entropy."""
 
 import copy
 import math

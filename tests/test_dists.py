@@ -74,8 +74,6 @@ def test_kl_helper_matches_torch_kl_divergence():
     torch.testing.assert_close(dists.kl_onehot(post[..., 0, :], prior[..., 0, :], event_dims=1),
                                kl_divergence(OneHotCategorical(logits=post[..., 0, :]),
                                              OneHotCategorical(logits=prior[..., 0, :])))
-    method = dists.OneHotDist(post, event_dims=2).kl(dists.OneHotDist(prior, event_dims=2))
-    torch.testing.assert_close(method, kl)
     assert dists.kl_onehot(post.half(), prior.half()).dtype == torch.float32
 
 

@@ -1,4 +1,4 @@
-"""The flat Dreamer agent and the LatentAgent base (spec §9): acting, one train step, imagination,
+"""The flat Dreamer agent and the LatentAgent base (docs/algorithm.md §8): acting, one train step, imagination,
 gradient routing, state round trips."""
 
 import copy

@@ -1,4 +1,4 @@
-"""Atari games `atari_<game>` (spec §7.3): frame skip with max-pooling, no-ops, lives, frame cap."""
+"""Atari games `atari_<game>` (docs/envs.md): frame skip with max-pooling, no-ops, lives, frame cap."""
 
 import numpy as np
 import pytest

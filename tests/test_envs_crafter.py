@@ -1,4 +1,4 @@
-"""Crafter `crafter_reward` / `crafter_noreward` (spec §7.3) and the Crafter score."""
+"""Crafter `crafter_reward` / `crafter_noreward` (docs/envs.md) and the Crafter score."""
 
 import importlib.util
 import math

@@ -1,4 +1,4 @@
-"""Control Suite tasks `dmc_<domain>_<task>[_<f>hz]` (spec §7.3)."""
+"""Control Suite tasks `dmc_<domain>_<task>[_<f>hz]` (docs/envs.md)."""
 
 import importlib.util
 import os

@@ -1,4 +1,4 @@
-"""DMLab adapter (spec §7.3) against the fake `deepmind_lab` module in tests/fake_deepmind_lab.py."""
+"""DMLab adapter (docs/envs.md) against the fake `deepmind_lab` module in tests/fake_deepmind_lab.py."""
 
 import sys
 

@@ -1,4 +1,4 @@
-"""LocoNav mazes (spec §7.2): maps, spawn/goal cells, goal reward semantics, camera, coverage."""
+"""LocoNav mazes (docs/envs.md): maps, spawn/goal cells, goal reward semantics, camera, coverage."""
 
 import importlib.util
 import re
@@ -10,13 +10,13 @@ from test_envs_wrappers import check_rollout, same_rollouts
 from director.envs import EnvError, loconav, make_env
 from director.envs.loconav_maps import MAPS, WALL_COLORS
 
-# (row, col) of P and G read off the spec's maps, and the map size.
+# (row, col) of P and G read off the reference's maps, and the map size.
 CELLS = {"maze_s": ((8, 2), (2, 8), 11), "maze_m": ((8, 2), (2, 2), 11),
          "maze_l": ((11, 5), (2, 2), 14), "maze_xl": ((14, 2), (2, 8), 17)}
 PROPRIO = re.compile(r".*(joints|sensors|actuator|effectors|appendages|bodies|height|zaxis).*")  # loconav preset
 
 
-def test_maps_are_the_spec_maps():
+def test_maps_are_the_reference_maps():
     assert set(MAPS) == set(CELLS)
     for name, (spawn, goal, size) in CELLS.items():
         rows = MAPS[name]
@@ -73,7 +73,7 @@ def test_ant_spaces_egocentric_camera_and_rollout():
     steps = check_rollout(env, steps=100, seed=0, image_shape=(64, 64, 3))
     assert not any(terminated or truncated for _, _, terminated, truncated in steps)
     physics = inner.dm_env.physics
-    assert physics.model.id2name(4, "camera") == "walker/egocentric"  # the spec's camera id 4 for the ant
+    assert physics.model.id2name(4, "camera") == "walker/egocentric"  # the reference's camera id 4 for the ant
     np.testing.assert_array_equal(steps[-1][0]["image"], physics.render(64, 64, camera_id="walker/egocentric"))
 
 

@@ -109,8 +109,8 @@ def test_conv_encoder_matches_plain_nchw_computation():
     torch.testing.assert_close(enc(x), expected)
 
 
-def test_conv_encoder_parameter_count_matches_spec():
-    # spec §10: 4 convs without bias + LN = 2.76 M at depth 64 on RGB.
+def test_conv_encoder_parameter_count_matches_the_reference():
+    # The reference's count: 4 convs without bias + LN = 2.76 M at depth 64 on RGB.
     count = sum(p.numel() for p in nets.ConvEncoder(3, depth=64).parameters())
     convs = 16 * (3 * 64 + 64 * 128 + 128 * 256 + 256 * 512)
     assert count == convs + 2 * (64 + 128 + 256 + 512)
@@ -143,7 +143,7 @@ def test_conv_decoder_intermediate_sizes_and_parameter_count():
     assert sizes == [5, 13, 30, 64]
     count = sum(p.numel() for p in dec.parameters())
     convs = 25 * 2048 * 256 + 25 * 256 * 128 + 36 * 128 * 64 + 36 * 64 * 3
-    assert count == convs + 3 + 2 * (256 + 128 + 64)  # ≈ 14.2 M, spec §10
+    assert count == convs + 3 + 2 * (256 + 128 + 64)  # ≈ 14.2 M, as the reference's decoder
 
 
 def test_conv_decoder_rejects_kernels_of_wrong_size():

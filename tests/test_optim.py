@@ -159,7 +159,7 @@ def test_state_dict_round_trip_gives_identical_next_step():
         assert torch.equal(a, b)
 
 
-# AutoAdapt (spec §1.9) ------------------------------------------------------------------------------------
+# AutoAdapt (docs/algorithm.md §1.6) --------------------------------------------------------------------------------
 
 
 def test_autoadapt_mult_update_rule():
@@ -218,7 +218,7 @@ def test_autoadapt_scale_is_a_buffer():
     assert list(adapt.parameters()) == [] and "scale" in adapt.state_dict()
 
 
-# Normalize (spec §4.3) ------------------------------------------------------------------------------------
+# Normalize (docs/algorithm.md §7.3) --------------------------------------------------------------------------------
 
 
 def _hand_normalize(batches, decay, max_, impl):

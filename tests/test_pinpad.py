@@ -1,4 +1,4 @@
-"""Pin Pad environment (spec §7.1): layouts, dynamics, rendering, episode bookkeeping."""
+"""Pin Pad environment (docs/envs.md): layouts, dynamics, rendering, episode bookkeeping."""
 
 import re
 import warnings
@@ -12,8 +12,8 @@ from director.envs.pinpad import LAYOUTS, PinPad, make
 
 NOOP, DOWN, UP, RIGHT, LEFT = range(5)
 
-# The spec §7.1 layout table, verbatim (eight written out as seven + pad 8).
-SPEC_TABLE = {
+# The reference's layouts as a table, written out independently of the code (eight = seven + pad 8).
+LAYOUT_TABLE = {
     "three": "1: x1–4,y1–4; 2: x6–9,y9–12; 3: x11–14,y1–4",
     "four": "1: x1–4,y1–4; 2: x11–14,y9–12; 3: x1–4,y9–12; 4: x11–14,y1–4",
     "five": "1: x1–3,y2–5; 2: x11–14,y10–12; 3: x1–3,y8–11; 4: x11–14,y1–3; 5: x12–14,y5–8",
@@ -21,7 +21,7 @@ SPEC_TABLE = {
     "seven": "1: x1–3,y1–2 + x1–2,y3; 2: x13–14,y10 + x12–14,y11–12; 3: x1–2,y5–8; "
              "4: x12–14,y1–2 + x13–14,y3; 5: x13–14,y5–8; 6: x1–2,y10 + x1–3,y11–12; 7: x6–9,y11–12",
 }
-SPEC_TABLE["eight"] = SPEC_TABLE["seven"] + "; 8: x6–9,y1–2"
+LAYOUT_TABLE["eight"] = LAYOUT_TABLE["seven"] + "; 8: x6–9,y1–2"
 
 # Hand computed: full colour, and floor(0.1 * c + 0.9 * 255) for the tint (0 -> 229, 128 -> 242).
 FULL = {1: (255, 0, 0), 2: (0, 255, 0), 3: (0, 0, 255), 4: (255, 255, 0),
@@ -31,8 +31,8 @@ TINT = {1: (255, 229, 229), 2: (229, 255, 229), 3: (229, 229, 255), 4: (255, 255
 WHITE, GREEN, GRAY, BLACK = (255, 255, 255), (223, 255, 223), (192, 192, 192), (0, 0, 0)
 
 
-def spec_pad_cells(row: str) -> dict[int, set[tuple[int, int]]]:
-    """Parses one spec table row into {label: {(x, y), ...}}."""
+def table_pad_cells(row: str) -> dict[int, set[tuple[int, int]]]:
+    """Parses one table row into {label: {(x, y), ...}}."""
     pads = {}
     for entry in row.split(";"):
         label, boxes = entry.split(":")
@@ -71,9 +71,9 @@ def visit(env, *cells):
     return rewards
 
 
-@pytest.mark.parametrize("layout", list(SPEC_TABLE))
-def test_layout_pad_cells_match_spec_table(layout):
-    expected = spec_pad_cells(SPEC_TABLE[layout])
+@pytest.mark.parametrize("layout", list(LAYOUT_TABLE))
+def test_layout_pad_cells_match_the_table(layout):
+    expected = table_pad_cells(LAYOUT_TABLE[layout])
     tiles = PinPad(layout).tiles
     assert tiles.shape == (14, 16)
     assert len(LAYOUTS[layout]) == len(expected)
@@ -195,7 +195,7 @@ def test_move_after_teleport_starts_from_the_new_cell():
 @pytest.mark.parametrize("layout, stand_on", [("six", 3), ("eight", 7), ("eight", 8)])
 def test_pixel_colours_of_pads_player_walls_and_status_bar(layout, stand_on):
     env = fresh(layout)
-    pads = spec_pad_cells(SPEC_TABLE[layout])
+    pads = table_pad_cells(LAYOUT_TABLE[layout])
     env.player = (7, 6)                                   # open floor, no pad under the player
     image = env.step(NOOP)[0]["image"]
     assert image.shape == (64, 64, 3) and image.dtype == np.uint8
@@ -221,7 +221,7 @@ def test_pixel_colours_of_pads_player_walls_and_status_bar(layout, stand_on):
 
 def test_status_bar_draws_history_entry_i_at_x_2i_plus_1():
     env = fresh("eight")
-    pads = spec_pad_cells(SPEC_TABLE["eight"])
+    pads = table_pad_cells(LAYOUT_TABLE["eight"])
     order = [8, 2, 7, 1, 3, 4, 6, 5]
     visit(env, *[min(pads[label]) for label in order])
     env.player = (7, 6)

@@ -1,4 +1,4 @@
-"""Tests for director/replay.py (spec §5)."""
+"""Tests for director/replay.py (docs/algorithm.md §9.1)."""
 
 import warnings
 

@@ -1,4 +1,4 @@
-"""The train loop: Every, episode statistics, and a random-agent run that resumes (spec §6)."""
+"""The train loop: Every, episode statistics, and a random-agent run that resumes (docs/algorithm.md §9.2)."""
 
 import json
 

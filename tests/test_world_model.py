@@ -1,4 +1,4 @@
-"""World model (spec §1): shapes, RSSM bookkeeping, KL balance, loss terms, optimiser, learning, bf16."""
+"""World model (docs/algorithm.md §1): shapes, RSSM bookkeeping, KL balance, loss terms, optimiser, learning, bf16."""
 
 import contextlib
 import math
@@ -142,15 +142,15 @@ def test_module_shapes_image_and_vectors():
     torch.manual_seed(0)
     config = make_config(**{"encoder.mlp_keys": ".*", "decoder.mlp_keys": ".*"})
     model = WorldModel(config, vector_space(), ACT)
-    # '.*' also feeds reward and is_terminal to the encoder (spec §1.3); the decoder
-    # reconstructs rank-1 vectors only (never scalars, never reward/is_*) (spec §1.5).
+    # '.*' also feeds reward and is_terminal to the encoder (algorithm.md §1.2); the decoder
+    # reconstructs rank-1 vectors only (never scalars, never reward/is_*).
     assert model.encoder.mlp_keys == ["speed", "vec", "reward", "is_terminal"]  # gymnasium sorts Dict keys
     assert model.encoder.mlp.in_dim == 5 + 1 + 1 + 1
     assert model.decoder.mlp_keys == ["vec"]
     b, t = 2, 3
     data = preprocess(random_batch(b, t, vectors=True), torch.device("cpu"))
     embed = model.encoder(data)
-    assert embed.shape == (b, t, 512 + 512)  # CNN 512 ++ MLP 512 (debug keeps encoder.mlp_units, spec §7.4)
+    assert embed.shape == (b, t, 512 + 512)  # CNN 512 ++ MLP 512 (debug keeps encoder.mlp_units)
     post, _ = model.rssm.observe(embed, data["action"], data["is_first"])
     feat = model.rssm.features(post)
     dists = model.decoder(feat)

@@ -6,7 +6,7 @@ instead of an ImportError at import time.
 
 Every env speaks the Gymnasium API with a Dict observation space (`image`:
 uint8 HxWxC, plus float32 vector keys) and a Discrete or Box action space.
-`terminated` is the spec's `is_terminal`; `terminated or truncated` is
+`terminated` is the agent's `is_terminal`; `terminated or truncated` is
 `is_last`. Values an env wants logged per episode go into `info` under keys
 starting with `log_` (scalars).
 """

@@ -1,4 +1,4 @@
-"""Atari 2600 games `atari_<game>` through ale-py (spec §7.3).
+"""Atari 2600 games `atari_<game>` through ale-py (docs/envs.md).
 
 Full 18-action set, sticky actions with p = 0.25 (`sticky`), frame skip
 `repeat` with the rewards summed and the image max-pooled over the last two
@@ -40,7 +40,7 @@ class Atari(gym.Env):
     """One game; observation {'image': uint8 [H, W, 1 or 3]}, action Discrete(18).
 
     The emulator runs with frame skip 1; this class repeats each action
-    `repeat` frames and max-pools the last two (spec §7.3). `noops` is the
+    `repeat` frames and max-pools the last two. `noops` is the
     largest number of random no-op frames at reset (0 disables them).
     """
 
@@ -95,7 +95,7 @@ class Atari(gym.Env):
         lost_life = lives < self._last_lives
         self._last_lives = lives
         done = terminated or truncated or (self._lives and lost_life)
-        # spec §7.3: is_terminal = is_last (the 108k-frame cap counts as terminal)
+        # is_terminal = is_last (the 108k-frame cap counts as terminal)
         return {"image": self._pooled(frame, previous)}, reward, bool(done), False, {}
 
     def render(self):

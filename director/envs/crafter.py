@@ -1,4 +1,4 @@
-"""Crafter `crafter_reward` / `crafter_noreward` (spec §7.3) and the Crafter score.
+"""Crafter `crafter_reward` / `crafter_noreward` (docs/envs.md) and the Crafter score.
 
 Observation {'image': uint8 [64, 64, 3]}, action Discrete(17), action repeat
 must be 1. `terminated` = (info['discount'] == 0), i.e. the player died; the

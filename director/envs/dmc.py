@@ -1,4 +1,4 @@
-"""DeepMind Control Suite tasks `dmc_<domain>_<task>[_<f>hz]` (spec §7.3).
+"""DeepMind Control Suite tasks `dmc_<domain>_<task>[_<f>hz]` (docs/envs.md).
 
 64×64 render from camera 0 (quadruped: 2), action repeat with summed rewards,
 `terminated` when the discount is 0, every state observation as a float32
@@ -124,7 +124,7 @@ def parse_task(task: str) -> tuple[str, str, float | None]:
 
 
 class DMC(DmEnvAdapter):
-    """One Control Suite task (spec §7.3); observation keys as the suite names them."""
+    """One Control Suite task; observation keys as the suite names them."""
 
     def __init__(self, domain: str, name: str, size=(64, 64), camera: int = -1, repeat: int = 1,
                  seed: int | None = None, frequency: float | None = None):

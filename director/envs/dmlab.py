@@ -1,4 +1,4 @@
-"""DeepMind Lab levels `dmlab_<level>` (spec §7.3).
+"""DeepMind Lab levels `dmlab_<level>` (docs/envs.md).
 
 RGB 64×64 image, the IMPALA 9-action set, action repeat `repeat` (4 in the
 preset) done by the engine with the rewards summed, a seeded reset per episode

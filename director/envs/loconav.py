@@ -1,4 +1,4 @@
-"""LocoNav mazes `loconav_<walker>_<maze>[_<f>hz]` (spec §7.2).
+"""LocoNav mazes `loconav_<walker>_<maze>[_<f>hz]` (docs/envs.md).
 
 A dm_control locomotion walker (`ant`: dm_control's Ant; `quadruped`: the
 Control Suite quadruped body as a locomotion walker, see `Quadruped`) in a
@@ -46,7 +46,7 @@ DEFAULT_HZ = 50.0
 
 
 def cell_center(row: int, col: int, height: int, width: int) -> np.ndarray:
-    """World (x, y) of the centre of map cell (row, col) (spec §7.2)."""
+    """World (x, y) of the centre of map cell (row, col)."""
     return np.array([(col - (width - 1) / 2) * CELL_SIZE, -(row - (height - 1) / 2) * CELL_SIZE])
 
 
@@ -195,7 +195,7 @@ def _build_classes():
             return [self.sensors_force, self.sensors_torque]
 
     class GoalMaze(random_goal_maze.RepeatSingleGoalMaze):
-        """RepeatSingleGoalMaze with the semantics of spec §7.2.
+        """RepeatSingleGoalMaze with the goal semantics of docs/envs.md.
 
         again=False: once touched, the goal pays 1 per step for the rest of the
         episode, without respawn or termination. again=True: the stock task with

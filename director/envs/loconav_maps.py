@@ -1,4 +1,4 @@
-"""Text maps of the LocoNav mazes (spec §7.2), rows top to bottom.
+"""Text maps of the LocoNav mazes (the reference's), rows top to bottom.
 
 '.' floor, '*' or a digit d a wall (gray, or colour tab10[d - 1]), 'P' the spawn, 'G' the goal.
 Floor cells outside the walls are unreachable.

@@ -1,4 +1,4 @@
-"""Pin Pad: visit the coloured pads of a grid world in a fixed order (spec §7.1).
+"""Pin Pad: visit the coloured pads of a grid world in a fixed order (docs/envs.md).
 
 The world is 16 columns (x = 0..15) by 14 rows (y = 0..13) of cells, ringed by
 walls. A task `pinpad_<n>` has n pads, labelled 1..n; walking onto (or standing
@@ -107,7 +107,7 @@ def build_tiles(pads: tuple[Pad, ...]) -> np.ndarray:
 
 
 class PinPad(gym.Env):
-    """The Pin Pad world for one layout (spec §7.1).
+    """The Pin Pad world for one layout.
 
     State, public so tests and tools can drive the env to known states:
       player:    (x, y) cell of the player; assigning it moves the player
@@ -161,7 +161,7 @@ class PinPad(gym.Env):
         return cells.repeat(CELL, axis=2).repeat(CELL, axis=3)   # 4x nearest upsampling
 
     def render(self) -> np.ndarray:
-        """The current frame, uint8 [64, 64, 3] (spec §7.1 rendering)."""
+        """The current frame, uint8 [64, 64, 3]."""
         if self.player is None:
             raise RuntimeError("PinPad has no state before reset(); call reset() first")
         x, y = self.player
@@ -215,7 +215,7 @@ class PinPad(gym.Env):
 
 
 def make(task: str, size=(64, 64), repeat: int = 1) -> PinPad:
-    """Builds `pinpad_<layout>` (spec §7.1).
+    """Builds `pinpad_<layout>`.
 
     Pin Pad only renders 64 x 64 frames and has no action repeat, so `size` must be
     (64, 64) and `repeat` 1 (`length` is applied by the registry's TimeLimit, seeding

@@ -1,4 +1,4 @@
-"""Pieces shared by the environment suites (spec §7, common wrappers).
+"""Pieces shared by the environment suites (docs/envs.md).
 
 - `ActionRepeat`: repeats an action and sums the rewards.
 - `NormalizeAction`: a Box action space with finite bounds seen as [-1, 1].
@@ -99,7 +99,7 @@ class SeedFirstReset(gym.Wrapper):
 
 
 class NormalizeAction(gym.ActionWrapper):
-    """A Box action space seen as [-1, 1]: a -> low + (a + 1) / 2 · (high − low) (spec §7).
+    """A Box action space seen as [-1, 1]: a -> low + (a + 1) / 2 · (high − low).
 
     Dimensions whose bounds are not both finite pass through unchanged. Values
     outside [-1, 1] are mapped by the same affine function, not clipped.
@@ -179,7 +179,7 @@ class DmEnvAdapter(gym.Env):
       size: (H, W) of the rendered image.
       random_state: the env's np.random.RandomState; `reset(seed=s)` reseeds it.
       repeat: action repeat; the rewards of the inner steps are summed and only
-        the last observation is rendered (spec §7.3).
+        the last observation is rendered.
       drop: observation keys to leave out.
 
     Observations: `image` plus one float32 [n] key per non-empty dm_env

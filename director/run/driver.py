@@ -1,6 +1,6 @@
 """Vectorised acting: steps N environments and emits per-env transitions.
 
-Transition layout (spec §6): the transition stored for env i at a step holds
+Transition layout (docs/algorithm.md §1.2): the transition stored for env i at a step holds
 the observation x_t together with the action that produced it (a_{t-1}), plus
 `reward`, `is_first`, `is_last`, `is_terminal` and the env's `log_*` values.
 At start, and whenever an env's last observation was `is_last`, the env is
@@ -38,7 +38,7 @@ Policy = Callable[[dict[str, np.ndarray], Any], tuple[np.ndarray, Any]]
 
 def observation(obs: dict, reward: float, first: bool, last: bool, terminal: bool,
                 info: dict | None = None) -> Transition:
-    """A Gymnasium step result as the transition dict of spec §6 (without the action)."""
+    """A Gymnasium step result as a transition dict (without the action)."""
     out = {key: np.asarray(value) for key, value in obs.items()}
     out["reward"] = np.float32(reward)
     out["is_first"] = np.bool_(first)
@@ -217,7 +217,7 @@ class Driver:
         self.state = None
 
     def _env_seed(self, index: int) -> int:
-        # spec §6: per-env seed = hash(seed, index), here a fixed mix of both.
+        # Per-env seed: a fixed mix of the run's seed, the env's index and the restarts so far.
         return int(np.random.SeedSequence([self.seed, index, self.restarts]).generate_state(1)[0])
 
     def _start(self, index: int):
