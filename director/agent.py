@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from director.dists import symlog
+from director.hardware import resolve_precision
 from director.optim import Optimizer
 from director.spaces import ActionSpace
 from director.world_model import preprocess
@@ -87,7 +88,7 @@ class LatentAgent:
         self.config = config
         self.obs_space, self.act_space = obs_space, act_space
         self.device = torch.device(device)
-        self.precision = config.precision
+        self.precision, self.precision_reason = resolve_precision(config.precision, self.device)
         self.reward_transform = REWARD_TRANSFORMS[config.transform_rewards]
         self.nets = nn.ModuleDict()  # every network; its module paths name the optimisers and checkpoint keys
 
@@ -121,7 +122,7 @@ class LatentAgent:
             state = dict(zip(("latent", "action", "carry"), state))
         with self.autocast():
             embed = self.wm.encoder(data)
-            latent, _ = self.wm.rssm.obs_step(state["latent"], state["action"], embed, data["is_first"])
+            latent = self.wm.rssm.obs_step(state["latent"], state["action"], embed, data["is_first"])
             outputs, carry = self.act(latent, state["carry"], is_first, mode, video)
         action = outputs["action"].float()
         numpy = {k: v.float().cpu().numpy() for k, v in outputs.items()}

@@ -29,7 +29,7 @@ PRESETS_FILE = pathlib.Path(__file__).with_name("configs.yaml")
 
 # Accepted values that the defaults' types cannot express (checked by `check_values`).
 AGENTS = ("director", "dreamer", "random")
-PRECISIONS = ("32", "bf16")
+PRECISIONS = ("auto", "32", "bf16")  # director.hardware resolves auto
 REWARD_TRANSFORMS = ("off", "sign", "tanh", "symlog")
 
 # Keys of earlier versions: old key (or group) -> the keys (or groups) it became.

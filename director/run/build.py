@@ -16,6 +16,7 @@ from director import checkpoint as ckpt
 from director import config as cfg
 from director.agent import Agent, RandomAgent
 from director.envs import episode_metrics, make_env, maker_options
+from director.hardware import keep_freed_memory
 from director.logger import Logger
 from director.replay import Replay
 from director.run.control import Settings
@@ -46,8 +47,9 @@ def resolve_device(name: str) -> torch.device:
 
 
 def setup_torch(config) -> torch.device:
-    """Seeds torch, sets its threads, and resolves `config.device`."""
+    """Seeds torch, sets its threads and the allocator (hardware.keep_freed_memory), resolves `config.device`."""
     torch.manual_seed(config.seed)
+    keep_freed_memory()
     threads = config.threads or (1 if config.env.parallel == "process" else 0)
     if threads:
         torch.set_num_threads(threads)
