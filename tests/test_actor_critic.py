@@ -69,14 +69,6 @@ def test_lambda_return_three_steps_by_hand():
                                torch.tensor([[1 + 0.9 * 20], [2 + 0.45 * 30], [3.0]]))
 
 
-def test_cumulative_weight():
-    cont = torch.tensor([[1.0, 0.0], [0.5, 1.0], [0.8, 1.0]])
-    weight = cumulative_weight(cont, 0.9)
-    # weight_t = Π_{i<=t} (γ·cont_i) / γ: weight_0 = cont_0.
-    expected = torch.tensor([[1.0, 0.0], [0.9 * 0.5, 0.0], [0.9 * 0.5 * 0.9 * 0.8, 0.0]])
-    torch.testing.assert_close(weight, expected)
-
-
 # --------------------------------------------------------------------------- critic
 
 

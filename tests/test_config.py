@@ -105,3 +105,42 @@ def test_value_checks():
     from director.envs import EnvError
     with pytest.raises(EnvError, match="unknown task 'pinpd_three'; known: pinpad_three"):
         resolve_run(["--task", "pinpd_three", "--logdir", "/nonexistent/x"])
+
+
+def test_a_saved_config_of_an_earlier_version_loads_under_the_new_names(tmp_path):
+    old = cfg.defaults().to_dict()
+    old["train"] = {k: v for k, v in old["train"].items() if k not in ("save_every", "video_every")}
+    old["train"].update(eval_every=1234, expl_until=0)
+    old["encdec_kl"] = old.pop("goal_beta") | {"target": 7.0}
+    old["encdec_opt"] = old.pop("goal_opt")
+    old["decoder"] |= {"image_dist": "mse", "inputs": ["deter", "stoch"]}
+    old["env"]["discretize"] = 0
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(old))
+    with pytest.warns(FutureWarning) as caught:
+        config = cfg.Config.load(path)
+    assert {str(w.message).split("config key ")[1].split(" ")[0] for w in caught} == {
+        "'train.eval_every'", "'encdec_kl'", "'encdec_opt'"}
+    assert config.train.save_every == config.train.video_every == 1234
+    assert config.goal_beta.target == 7.0 and "encdec_kl" not in config and "train.expl_until" not in config
+    assert config == cfg.defaults().update({"train.save_every": 1234, "train.video_every": 1234,
+                                            "goal_beta.target": 7.0})
+
+
+@pytest.mark.parametrize("key, value, reason", [
+    ("train.expl_until", 1000, "no separate exploration policy"),
+    ("decoder.image_dist", "binary", "summed squared error"),
+    ("actor.inputs", ["deter"], "inputs are fixed"),
+    ("env.discretize", 5, "no env discretises"),
+])
+def test_a_removed_key_with_another_value_than_its_only_one_fails_saying_why(key, value, reason):
+    with pytest.raises(cfg.ConfigError, match=f"'{key}' was removed .*{reason}"):
+        cfg.build([], {key: value})
+
+
+def test_check_values_refuses_what_is_not_implemented():
+    with pytest.raises(cfg.ConfigError, match="compile=True is not accepted; accepted: false"):
+        cfg.check_values(cfg.build([], {"compile": True}))
+    with pytest.raises(cfg.ConfigError, match="precision"):
+        cfg.check_values(cfg.build([], {"precision": "fp16"}))
+    cfg.check_values(cfg.build(["pinpad", "debug"]))

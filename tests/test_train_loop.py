@@ -1,62 +1,18 @@
-"""The train loop: Every, episode statistics, and a random-agent run that resumes (docs/algorithm.md §9.2)."""
+"""The training loop (docs/algorithm.md §9.2): its phases, and a random-agent run that resumes."""
 
 import json
 
 import numpy as np
-import pytest
 
 from director import cli
-from director.run.control import Every
+from director import config as cfg
+from director.agent import RandomAgent
+from director.checkpoint import CheckpointDir
+from director.logger import Logger
+from director.replay import Replay
+from director.run import build
 from director.run.episodes import EpisodeStats
-
-
-def test_every_fires_first_then_each_period_without_drift():
-    every = Every(10)
-    fired = [step for step in (3, 5, 12, 13, 14, 29, 33, 42, 43) if every(step)]
-    # first call fires and sets last = 3; then >= 13 (last 13), >= 23 -> 29 (last 23), >= 33, >= 43
-    assert fired == [3, 13, 29, 33, 43]
-    assert every.last == 43
-
-
-def test_every_catches_up_by_whole_periods_after_a_jump():
-    every = Every(4)
-    assert every(0)
-    assert every(11)          # last -> 8 (0 + 2 * 4), not 11
-    assert not every(11)
-    assert every(12)
-
-
-def test_every_zero_never_fires():
-    every = Every(0)
-    assert not any(every(step) for step in range(5))
-
-
-def _step(reward, first=False, last=False, **logs):
-    transition = {"reward": np.float32(reward), "is_first": first, "is_last": last}
-    transition.update({k: np.float32(v) for k, v in logs.items()})
-    return transition
-
-
-def test_episode_stats_values_on_a_hand_made_episode():
-    stats = EpisodeStats(sum_keys="^log_gem$", mean_keys="^log_(gem|speed)$", max_keys="^log_speed$")
-    rewards = [0.0, 1.0, 0.0, 0.05, 2.0]
-    gems = [0, 0, 3, 1, 0]
-    speed = [0.5, 1.5, 1.0, 2.0, 0.0]
-    out = None
-    for t, (r, g, s) in enumerate(zip(rewards, gems, speed)):
-        # a second env's episode interleaved must not leak into env 0's statistics
-        assert stats.add(_step(7.0, first=t == 0, log_gem=9, log_speed=9, log_zero=0), worker=1) is None
-        out = stats.add(_step(r, first=t == 0, last=t == 4, log_gem=g, log_speed=s, log_zero=0), worker=0)
-        if t < 4:
-            assert out is None
-    assert out["episode/length"] == 4                               # steps - 1
-    assert out["episode/score"] == pytest.approx(3.05)
-    assert out["episode/reward_rate"] == pytest.approx(2 / 5)       # rewards >= min + 0.1: 1.0 and 2.0
-    assert out["logs/sum_gem"] == pytest.approx(4.0)
-    assert out["logs/mean_gem"] == pytest.approx(0.8)
-    assert out["logs/mean_speed"] == pytest.approx(1.0)
-    assert out["logs/max_speed"] == pytest.approx(2.0)
-    assert "logs/sum_zero" not in out and "logs/max_gem" not in out  # always zero / not matched
+from director.run.train import Trainer
 
 
 def _records(logdir):
@@ -93,3 +49,78 @@ def test_random_agent_run_writes_metrics_and_replay_and_resumes(tmp_path, capsys
     assert steps == sorted(set(steps)) and steps[-1] == 500       # no step twice, continues to 500
     assert steps[len(first)] > 300
     assert len(list((logdir / "replay").glob("*.npz"))) > len(episodes)
+
+
+class RecordingAgent:
+    """An agent without networks that records at which env step the loop calls it, and how."""
+
+    class Opt:
+        steps, skipped = 0, 0
+
+    def __init__(self, act_space):
+        self.random = RandomAgent(act_space, 0)
+        self.opt = self.Opt()
+        self.trainer = None
+        self.calls: list[tuple] = []
+
+    def policy(self, obs, state=None, mode="train", video=False):
+        self.calls.append(("policy", self.trainer.step, mode, video))
+        outputs, _ = self.random.policy(obs)
+        if video:
+            outputs["log_goal"] = np.ones((len(obs["is_first"]), *obs["image"].shape[1:]), np.float32)
+        return outputs, (state or 0) + 1
+
+    def update(self, batch):
+        self.calls.append(("update", self.trainer.step, batch["image"].shape[:2]))
+        self.opt.steps += 1
+        return {"loss": 1.0}
+
+    def report(self, batch):
+        self.calls.append(("report", self.trainer.step))
+        return {"value": 2.0}
+
+    def optimizers(self):
+        return {"fake": self.opt}
+
+    def state_dict(self):
+        return {"steps": self.opt.steps}
+
+    def load_state_dict(self, state):
+        self.opt.steps = state["steps"]
+
+
+def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_every_steps(tmp_path):
+    config = cfg.build(["pinpad", "debug"], {
+        "task": "pinpad_three", "device": "cpu", "env.length": 20, "batch_size": 2, "train.steps": 80,
+        "train.train_fill": 30, "train.eval_fill": 20, "train.train_every": 10, "train.log_every": 25,
+        "train.save_every": 1000, "train.video_every": 1000, "train.pretrain": 2})
+    driver = build.make_driver(config)
+    agent = RecordingAgent(driver.act_space)
+    logger = Logger(tmp_path, terminal=False, tensorboard=False)
+    replay, eval_replay = Replay(None, 1000, 12), Replay(None, 1000, 12, seed=1)
+    trainer = Trainer(agent, RandomAgent(driver.act_space, 0), replay, driver, logger,
+                      CheckpointDir(tmp_path / "checkpoints"), build.settings(config), EpisodeStats("^$", "^$", "^$"),
+                      eval_replay=eval_replay)
+    agent.trainer = trainer
+    trainer.run()
+    driver.close()
+    policy = [c for c in agent.calls if c[0] == "policy"]
+    updates = [c for c in agent.calls if c[0] == "update"]
+    reports = [c[1] for c in agent.calls if c[0] == "report"]
+    # Eval prefill: its 20 steps (and an episode of 21) are not counted; the train prefill then needs 30 steps
+    # and an episode of each env: 2 envs x 21 transitions = step 42, where the agent takes over.
+    assert eval_replay.episodes >= 1 and eval_replay.steps >= 20
+    start = policy[0][1]
+    assert start == 42 and all(mode == "train" for _, _, mode, _ in policy)
+    assert agent.calls.index(policy[0]) == 2 and [u[1] for u in updates[:2]] == [42, 42]  # pretrain 2
+    assert all(shape == (2, 12) for *_, shape in updates)
+    # In the train phase: an update at the first transition and then every 10 env steps.
+    assert [u[1] for u in updates[2:]] == [43, 53, 63, 73] and trainer.learner.updates == 6
+    # Log lines after vector steps (2 env steps each) at the first one, then whenever 25 more have passed
+    # (2, 28, 52, 78) and at the end; reports (a train and an eval batch) only at those while training.
+    logged = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in logged] == [2, 28, 52, 78, 80]
+    assert reports == [52, 52, 78, 78, 80, 80]
+    assert "report/value" in logged[2] and "eval/value" in logged[2] and "report/value" not in logged[1]
+    assert [r["train/updates"] for r in logged] == [0, 0, 3, 6, 6]
+    assert trainer.step == 80 and trainer.logged_step == 80

@@ -6,6 +6,7 @@ import dataclasses
 import pathlib
 import signal
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -63,6 +64,20 @@ class Clocks:
     def load_state_dict(self, state: dict[str, int | None]) -> None:
         for name, last in state.items():
             self.clocks[name.removeprefix("should_")].last = last  # earlier versions: `should_train`, ...
+
+
+class Rate:
+    """Steps per second between calls; None when no step was taken or less than a second passed."""
+
+    def __init__(self):
+        self.last = (time.time(), 0)
+
+    def __call__(self, step: int) -> float | None:
+        now, (then, last_step) = time.time(), self.last
+        self.last = (now, step)
+        if step > last_step and now - then >= 1.0:  # a shorter span gives no useful rate
+            return (step - last_step) / (now - then)
+        return None
 
 
 class Interrupted(KeyboardInterrupt):

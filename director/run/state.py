@@ -1,4 +1,5 @@
-"""What a checkpoint of a training run holds: a registry of named parts, saved and restored by one loop.
+"""What a checkpoint of a training run holds: a registry of named parts, saved and restored by one loop,
+and resuming a run from its newest checkpoint.
 
 Each part has `state_dict()` and `load_state_dict(state)`: the agents, replays, driver and episode
 statistics are parts themselves; the small adapters below make parts of the loop's counters,
@@ -14,8 +15,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from director.checkpoint import CheckpointError, load_into
-from director.logger import to_scalar
+from director.checkpoint import CheckpointDir, CheckpointError, load_into
+from director.logger import Logger, to_scalar
 
 
 class Part(Protocol):
@@ -51,6 +52,25 @@ class RunState:
                 self.missing[name]()
             else:
                 load_into(part, state[name], name)
+
+
+def resume(state: RunState, checkpoints: CheckpointDir, logger: Logger, step: Callable[[], int],
+           device: str | torch.device) -> bool:
+    """Loads the newest readable checkpoint into `state`, if any, and drops the metric records after its step.
+
+    Without a checkpoint every record is dropped: they belong to a run that died before its first
+    checkpoint and whose steps are about to be taken again. `step()` reads the restored step.
+    """
+    found = checkpoints.load_latest(map_location=device)
+    if found is not None:
+        state.load_state_dict(found[1])
+    dropped = logger.resume(step())
+    if found is not None:
+        print(f"[train] resumed from {found[0].name} at step {step():,}"
+              + (f" ({dropped} metric records after it dropped)" if dropped else ""))
+    elif dropped:
+        print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
+    return found is not None
 
 
 def keep() -> None:

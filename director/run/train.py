@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -25,11 +24,11 @@ from director import checkpoint as ckpt
 from director.agent import Agent
 from director.logger import Logger
 from director.replay import Replay
-from director.run.control import Clocks, Settings, StopSignals
+from director.run.control import Clocks, Rate, Settings, StopSignals
 from director.run.driver import Driver
 from director.run.episodes import EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
-from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep
+from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep, resume
 
 
 @dataclasses.dataclass
@@ -57,14 +56,14 @@ class Trainer:
         self.videos = VideoRecorder(s.log_keys_video)
         self.pending = PendingMetrics()
         self.phase: Phase | None = None
-        self._timer = (time.time(), 0)
+        self._rate = Rate()
         self._record = [self._count, replay.add, self._add_episode]  # per transition while the replay fills
         self._periodic = [self._video_if_due, self._log_if_due]
         driver.on_step(lambda transition, worker: [f(transition, worker) for f in self.phase.on_transition])
         self.state = RunState()
         self.state.add(step=Attribute(self, "step"), updates=Attribute(self.learner, "updates"), every=self.clocks,
                        agent=agent, random_agent=random_agent, replay=replay, torch_rng=TorchRNG())
-        self.state.add(logged_step=Attribute(self, "logged_step"),  # earlier checkpoints: at a log line
+        self.state.add(logged_step=Attribute(self, "logged_step"),  # older checkpoints: logged at their step
                        missing=lambda: setattr(self, "logged_step", self.step))
         self.state.add(nonfinite_updates=Attribute(self.learner, "nonfinite_updates"), driver=driver, episodes=episodes,
                        pending=self.pending, cuda_rng=CudaRNG(), config=Saved(config), missing=keep)
@@ -178,14 +177,13 @@ class Trainer:
             if self.eval_replay is not None and self.eval_replay.episodes:
                 eval_batch = self.eval_replay.sample(self.settings.batch_size)
                 metrics.update({f"eval/{k}": v for k, v in self.agent.report(eval_batch).items()})
-        now = time.time()
-        if self.step > self._timer[1] and now - self._timer[0] >= 1.0:  # a shorter span gives no useful rate
-            metrics["fps"] = (self.step - self._timer[1]) / (now - self._timer[0])
-        self._timer = (now, self.step)
+        fps = self._rate(self.step)
+        if fps is not None:
+            metrics["fps"] = fps
         metrics.update({f"replay/{k}": v for k, v in self.replay.stats().items()})
         metrics.update(self.driver.stats())
-        learner = self.learner
-        metrics.update({"train/updates": learner.updates, "train/nonfinite_updates": learner.nonfinite_updates})
+        metrics.update({"train/updates": self.learner.updates,
+                        "train/nonfinite_updates": self.learner.nonfinite_updates})
         self.logger.log(self.step, metrics)
         self.logged_step = self.step
 
@@ -202,18 +200,5 @@ class Trainer:
         return path
 
     def restore(self) -> bool:
-        """Loads the newest readable checkpoint, if any, and drops the metric records after its step.
-
-        Without a checkpoint every record is dropped: they belong to a run that died before
-        its first checkpoint and whose steps are about to be taken again.
-        """
-        found = self.checkpoints.load_latest(map_location=self.device)
-        if found is not None:
-            self.state.load_state_dict(found[1])
-        dropped = self.logger.resume(self.step)
-        if found is not None:
-            print(f"[train] resumed from {found[0].name} at step {self.step:,}"
-                  + (f" ({dropped} metric records after it dropped)" if dropped else ""))
-        elif dropped:
-            print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
-        return found is not None
+        """Loads the newest readable checkpoint, if any, and drops the metric records after its step."""
+        return resume(self.state, self.checkpoints, self.logger, lambda: self.step, self.device)

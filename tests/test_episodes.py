@@ -1,0 +1,96 @@
+"""Episode statistics and videos (director/run/episodes.py), and the task metrics the envs provide."""
+
+import numpy as np
+import pytest
+
+from director.envs import episode_metrics
+from director.envs.crafter import CrafterScore, crafter_score
+from director.run.episodes import EpisodeStats, VideoRecorder, side_by_side
+
+
+def _step(reward, first=False, last=False, **logs):
+    transition = {"reward": np.float32(reward), "is_first": first, "is_last": last}
+    transition.update({k: np.float32(v) for k, v in logs.items()})
+    return transition
+
+
+def test_episode_stats_values_on_a_hand_made_episode():
+    stats = EpisodeStats(sum_keys="^log_gem$", mean_keys="^log_(gem|speed)$", max_keys="^log_speed$")
+    rewards = [0.0, 1.0, 0.0, 0.05, 2.0]
+    gems = [0, 0, 3, 1, 0]
+    speed = [0.5, 1.5, 1.0, 2.0, 0.0]
+    out = None
+    for t, (r, g, s) in enumerate(zip(rewards, gems, speed)):
+        # a second env's episode interleaved must not leak into env 0's statistics
+        assert stats.add(_step(7.0, first=t == 0, log_gem=9, log_speed=9, log_zero=0), worker=1) is None
+        out = stats.add(_step(r, first=t == 0, last=t == 4, log_gem=g, log_speed=s, log_zero=0), worker=0)
+        if t < 4:
+            assert out is None
+    assert out["episode/length"] == 4                               # steps - 1
+    assert out["episode/score"] == pytest.approx(3.05)
+    assert out["episode/reward_rate"] == pytest.approx(2 / 5)       # rewards >= min + 0.1: 1.0 and 2.0
+    assert out["logs/sum_gem"] == pytest.approx(4.0)
+    assert out["logs/mean_gem"] == pytest.approx(0.8)
+    assert out["logs/mean_speed"] == pytest.approx(1.0)
+    assert out["logs/max_speed"] == pytest.approx(2.0)
+    assert "logs/sum_zero" not in out and "logs/max_gem" not in out  # always zero / not matched
+
+
+def test_task_metrics_come_from_the_env_registry():
+    assert episode_metrics("pinpad_three") == []
+    (score,) = episode_metrics("crafter_reward")
+    assert isinstance(score, CrafterScore)
+
+
+def test_crafter_score_over_all_episodes_so_far_and_its_state():
+    stats = EpisodeStats("^$", "^$", "^$", [CrafterScore()])
+    episodes = [{"wood": [0, 1, 2], "stone": [0, 0, 0]}, {"wood": [0, 0, 0], "stone": [0, 0, 1]}]
+    scores = []
+    for logs in episodes:
+        for t in range(3):
+            values = {f"log_achievement_collect_{name}": v[t] for name, v in logs.items()}
+            out = stats.add(_step(0.0, first=t == 0, last=t == 2, **values), worker=0)
+        scores.append(out["episode/crafter_score"])
+    # success rates after two episodes: wood 1/2, stone 1/2
+    assert scores[0] == pytest.approx(crafter_score({"collect_wood": 1.0, "collect_stone": 0.0}))
+    assert scores[1] == pytest.approx(crafter_score({"collect_wood": 0.5, "collect_stone": 0.5}))
+    state = stats.state_dict()
+    assert state == {"achievements": {"achievement_collect_wood": 1, "achievement_collect_stone": 1},
+                     "episodes_with_achievements": 2}
+    restored = EpisodeStats("^$", "^$", "^$", [CrafterScore()])
+    restored.load_state_dict(state)
+    assert restored.state_dict() == state
+    # Without achievement logs (another task) there is no score.
+    assert "episode/crafter_score" not in EpisodeStats("^$", "^$", "^$", [CrafterScore()]).add(
+        _step(1.0, first=True, last=True), worker=0)
+
+
+def frame_obs(t, first=False, last=False, n=2):
+    return {"image": np.full((n, 4, 4, 3), t, np.uint8), "is_first": np.array([first] * n),
+            "is_last": np.array([last] * n)}
+
+
+def test_video_of_env_0s_next_episode_with_the_policy_images_beside_the_frames():
+    recorder = VideoRecorder(("image",))
+    goal = {"action": np.zeros((2, 5)), "log_goal": np.full((2, 4, 4, 3), 0.5, np.float32)}
+    assert not recorder.recording(frame_obs(0, first=True))  # not wanted yet
+    assert recorder.add(frame_obs(0, first=True), goal) == {}
+    recorder.wanted = True
+    assert not recorder.recording(frame_obs(1))  # waits for the next episode start
+    videos = {}
+    for t, (first, last) in enumerate([(True, False), (False, False), (False, True)]):
+        obs = frame_obs(10 + t, first, last)
+        assert recorder.recording(obs)
+        videos = recorder.add(obs, goal)
+        assert bool(videos) == last
+    assert set(videos) == {"episode/policy_image", "episode/policy_image_with_goal"}
+    np.testing.assert_array_equal(videos["episode/policy_image"][:, 0, 0, 0], [10, 11, 12])
+    assert videos["episode/policy_image_with_goal"].shape == (3, 4, 8, 3)
+    assert (videos["episode/policy_image_with_goal"][:, :, 4:] == 127).all()
+    assert not recorder.recording(frame_obs(20, first=True))  # one episode per request
+
+
+def test_side_by_side_repeats_a_grey_image_over_the_frame_channels():
+    frame = np.zeros((2, 3, 3), np.uint8)
+    out = side_by_side(frame, np.ones((2, 3, 1), np.float32))
+    assert out.shape == (2, 6, 3) and (out[:, 3:] == 255).all() and (out[:, :3] == 0).all()
