@@ -157,9 +157,11 @@ class Director(LatentAgent):
 
     def update_worker(self, traj) -> dict[str, torch.Tensor]:
         """Eqs. 10-12 for the worker on the split trajectory: K-step segments, each with one goal."""
+        # `delta` before split_traj, as the reference: a segment's bootstrap entry keeps goal_K − deter_K
+        # with the next goal, while its `goal` is swapped back to the segment's own.
+        traj = {**traj, "delta": traj["goal"] - traj["deter"]}
         with self.autocast():
             wtraj = split_traj(traj, self.imag_k, self.discount)
-            wtraj["delta"] = wtraj["goal"] - wtraj["deter"]
             return {f"worker_{k}": v for k, v in self.worker.update(wtraj).items()}
 
     def update_manager(self, traj) -> dict[str, torch.Tensor]:

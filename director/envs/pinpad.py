@@ -23,7 +23,7 @@ import numpy as np
 from director.envs.errors import EnvError
 
 # One pad is a tuple of inclusive cell boxes (x_first, x_last, y_first, y_last);
-# a layout lists its pads in label order 1..n. Spec §7.1, layout table.
+# a layout lists its pads in label order 1..n, as the reference's layouts do.
 Box = tuple[int, int, int, int]
 Pad = tuple[Box, ...]
 
@@ -68,7 +68,7 @@ LAYOUTS: dict[str, tuple[Pad, ...]] = {
     "eight": _SEVEN + (((6, 9, 1, 2),),),
 }
 
-# Pad colours by label (index 0 unused). Spec §7.1.
+# Pad colours by label (index 0 unused).
 PAD_COLORS = np.array([
     (0, 0, 0), (255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0),
     (255, 0, 255), (0, 255, 255), (128, 0, 128), (0, 128, 128),
@@ -86,7 +86,7 @@ WALL, FLOOR = -1, 0               # tile codes; pads are their label 1..n
 COUNTDOWN = 10                    # steps of green floor after a reward
 REWARD = 10.0
 
-# Action -> (dx, dy): no-op, down (y+1), up (y-1), right (x+1), left (x-1). Spec §7.1.
+# Action -> (dx, dy): no-op, down (y+1), up (y-1), right (x+1), left (x-1).
 MOVES = ((0, 0), (0, 1), (0, -1), (1, 0), (-1, 0))
 
 
