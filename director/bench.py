@@ -1,5 +1,7 @@
 """`director bench`: throughput and FLOPs of the agent's train step on synthetic data.
 
+(One file for one command: the synthetic batch, the FLOP accounting, the timing and the table serve only it.)
+
     director bench [--configs a b ...] [--agent director|dreamer] [--key value ...]
                    [--steps N] [--seconds S] [--warmup W] [--json FILE]
 

@@ -4,6 +4,9 @@ Batches are batch-major: observations `[B, T, ...]`, latent states are dicts
 `{deter [B, T, D], stoch [B, T, S, C], logit [B, T, S, C]}`. The action stored
 at index t is the one that produced observation t (zeros at `is_first`), so
 `observe` feeds `action[t]` as the previous action together with `embed[t]`.
+
+The file is longer than most: its parts are built, trained and reported as one model, and `imagine`
+rolls any policy out in it.
 """
 
 from __future__ import annotations
