@@ -1,4 +1,4 @@
-"""Adam with the reference's ε convention, the optimiser wrapper, and adaptive loss scales."""
+"""Adam with the reference's ε convention, the optimiser wrapper, and adaptive loss scales (docs/algorithm.md §1.6)."""
 
 from __future__ import annotations
 
@@ -90,7 +90,7 @@ class Adam(torch.optim.Optimizer):
 
 
 class Optimizer:
-    """Adam (β 0.9, 0.999, Keras ε) with global-norm clipping and decoupled weight decay on kernels.
+    """Adam (β 0.9, 0.999, Keras ε) with global-norm clipping and decoupled weight decay on kernels (algorithm.md §1.6).
 
     `step(loss)` computes the gradients of the float32 scalar `loss` w.r.t. this optimiser's parameters only
     (other modules' `.grad` stay untouched), scales them by clip/max(norm, clip) when their global norm
@@ -186,7 +186,7 @@ def _global_norm(grads: list[torch.Tensor], device: torch.device) -> torch.Tenso
 
 
 class AutoAdapt(nn.Module):
-    """Adaptive, non-trainable scale of a regulariser (spec §1.9), e.g. the KL or entropy coefficient.
+    """Adaptive, non-trainable scale of a regulariser (algorithm.md §1.6), e.g. the KL or entropy coefficient.
 
     `forward(reg [..., *shape])` optionally updates the scale from the mean of `reg` over its leading axes,
     then returns (sg(scale)·reg, or −sg(scale)·reg when `inverse`; same shape as reg) and metrics
@@ -202,7 +202,7 @@ class AutoAdapt(nn.Module):
         self.shape = tuple(shape)
         self.target, self.min, self.max, self.vel, self.thres = target, min, max, vel, thres
         self.inverse, self.impl = inverse, impl
-        initial = scale if impl == "fixed" else 1.0  # mult/prop start at ones (spec §1.9)
+        initial = scale if impl == "fixed" else 1.0  # mult/prop start at ones
         self.register_buffer("scale", torch.full(self.shape, float(initial)))
 
     @torch.no_grad()

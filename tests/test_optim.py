@@ -276,7 +276,7 @@ def test_clip_zero_means_no_clipping():
     assert metrics["model_grad_norm"] > 100 and torch.allclose(norm, metrics["model_grad_norm"])
 
 
-# AutoAdapt (spec §1.9) ------------------------------------------------------------------------------------
+# AutoAdapt (docs/algorithm.md §1.6) --------------------------------------------------------------------------------
 
 
 def test_autoadapt_mult_update_rule():
@@ -335,7 +335,7 @@ def test_autoadapt_scale_is_a_buffer():
     assert list(adapt.parameters()) == [] and "scale" in adapt.state_dict()
 
 
-# Normalize (spec §4.3) ------------------------------------------------------------------------------------
+# Normalize (docs/algorithm.md §7.3) --------------------------------------------------------------------------------
 
 
 def _hand_normalize(batches, decay, max_, impl):
