@@ -337,7 +337,8 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
                   "stoch": config.rssm.stoch, "classes": config.rssm.classes,
                   "cnn_depth": config.encoder.cnn_depth, "train_every": every, "envs": envs},
         "params": params,
-        "machine": {"device": str(device), "cpu": _cpu_name(), "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None, "threads": torch.get_num_threads(),
+        "machine": {"device": str(device), "cpu": _cpu_name(),
+                    "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None, "threads": torch.get_num_threads(),
                     "precision": agent.precision, "precision_config": config.precision,
                     "precision_reason": agent.precision_reason, "compile": config.compile, "torch": torch.__version__,
                     "python": platform.python_version(), "load_avg_before": list(load_before),
@@ -370,6 +371,7 @@ def format_table(r: dict[str, Any]) -> str:
     s, m, t, p, f = r["sizes"], r["machine"], r["train"], r["policy"], r["flops"]
     peak = r["matmul_peak"]
     load = " ".join(f"{x:.2f}" for x in m["load_avg_before"])
+    gpu = f"{m['gpu']}, " if m.get("gpu") else ""
     overrides = f", overrides {r['overrides']}" if r["overrides"] else ""
     peak_text = f"float32 {peak['float32_gflops']:.1f} GFLOP/s"
     if "bf16_gflops" in peak:
@@ -383,7 +385,7 @@ def format_table(r: dict[str, Any]) -> str:
                                                       if r["code"]["modified"] else ""))
                  if r["code"] else "not a git checkout"),
         ("params", ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in r["params"].items())),
-        ("machine", f"{m['device']} ({m['gpu'] + ', ' if m.get('gpu') else ''}{m['cpu']}), {m['threads']} thread(s), torch {m['torch']}, "
+        ("machine", f"{m['device']} ({gpu}{m['cpu']}), {m['threads']} thread(s), torch {m['torch']}, "
                     f"load avg {load}, peak memory {m['max_rss_gb']:.1f} GiB"),
         ("precision", f"{'float32' if m['precision'] == '32' else m['precision']} "
                       f"(precision {m['precision_config']}: {m['precision_reason']})"),
