@@ -2,12 +2,14 @@
 
     python benchmarks/compare.py e793082 HEAD --configs bench_medium --precision 32 --threads 1
     python benchmarks/compare.py main WORKTREE --configs pinpad small --rounds 6 --steps 2
+    python benchmarks/compare.py HEAD:precision=32 HEAD:precision=bf16 --configs pinpad small
 
 Each revision is exported (`git archive`) into a scratch folder and imported from there by a worker
 process of its own; `WORKTREE` means the files as they are now, uncommitted changes included. Both
 workers build the same agent from the same config on the same synthetic batch and warm up; then the
 workers take turns, `--steps` train steps each per round, for `--rounds` rounds, so that a change of the
-machine's load hits both alike. Only one worker computes at a time.
+machine's load hits both alike. Only one worker computes at a time. `REV:key=value,key=value` adds config
+overrides for that side only (two settings of one revision, say).
 
 Presets and `--key value` overrides are config values as for `director bench` (give `--precision`
 explicitly when a revision predates `precision: auto`). Options of this script:
@@ -108,6 +110,18 @@ def export(revision: str, folder: pathlib.Path) -> str:
     return commit
 
 
+def split_side(spec: str) -> tuple[str, dict[str, str]]:
+    """'REV' or 'REV:key=value,key=value' -> (REV, {key: value}); the values are parsed like `--key value`."""
+    revision, _, extra = spec.partition(":")
+    overrides = {}
+    for item in filter(None, extra.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"compare.py: '{item}' in '{spec}' is not key=value")
+        overrides[key] = value
+    return revision, overrides
+
+
 def _git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
 
@@ -157,9 +171,12 @@ def main(argv: list[str]) -> int:
     scratch = pathlib.Path(options["keep"] or tempfile.mkdtemp(prefix="director-compare-"))
     workers: list[Worker] = []
     try:
-        names = [export(rev, scratch / f"rev{i}") for i, rev in enumerate(revisions)]
-        request = {"presets": presets, "overrides": overrides, "warmup": options["warmup"]}
+        sides = [split_side(rev) for rev in revisions]
+        names = [export(rev, scratch / f"rev{i}") + (f" {','.join(f'{k}={v}' for k, v in extra.items())}"
+                                                      if extra else "")
+                 for i, (rev, extra) in enumerate(sides)]
         for i, name in enumerate(names):  # built and warmed up one after the other
+            request = {"presets": presets, "overrides": {**overrides, **sides[i][1]}, "warmup": options["warmup"]}
             workers.append(Worker(name, scratch / f"rev{i}", request))
             ready = workers[-1].receive()
             print(f"[compare] {name}: ready ({ready['threads']} thread(s), precision {ready['precision']})",

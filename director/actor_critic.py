@@ -1,4 +1,5 @@
-"""Imagination actor-critic (spec §4): critics with slow targets, λ-returns, normalisers, entropy.
+"""Imagination actor-critic (paper eqs. 9-12, docs/algorithm.md §7): critics with slow targets, λ-returns,
+normalisers, entropy.
 
 Trajectories are time-major dicts: states `deter [L+1, N, D]`, `stoch [L+1, N, S, C]`
 (plus `goal` for the worker), `action [L+1, N, ...]` (the action taken at each state),
@@ -20,7 +21,7 @@ from director.optim import AutoAdapt, Optimizer
 
 
 def lambda_return(reward: torch.Tensor, value: torch.Tensor, disc: torch.Tensor, lam: float) -> torch.Tensor:
-    """λ-returns (spec §4.1): reward, disc [L, N], value [L+1, N] -> R [L, N].
+    """λ-returns (eq. 10, algorithm.md §7.1): reward, disc [L, N], value [L+1, N] -> R [L, N].
 
     R_L = v_L;  R_t = r_t + disc_t·((1 − λ)·v_{t+1} + λ·R_{t+1}),  disc_t = γ·cont_{t+1}.
     """
@@ -33,7 +34,7 @@ def lambda_return(reward: torch.Tensor, value: torch.Tensor, disc: torch.Tensor,
 
 
 class VFunction(nn.Module):
-    """A state-value critic for one reward, with a slow target network (spec §4.1).
+    """A state-value critic for one reward, with a slow target network (eq. 11, algorithm.md §7.1).
 
     The slow-target counter is a Python int (kept in the module's extra state), so deciding
     whether to copy needs no device sync.
@@ -43,7 +44,7 @@ class VFunction(nn.Module):
         super().__init__()
         c = config.critic
         self.name, self.inputs = name, list(inputs)
-        self.net = nets.MLP(in_dim, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale)
+        self.net = nets.MLP(in_dim, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale, float32=True)
         self.target_net = copy.deepcopy(self.net).requires_grad_(False)
         self.use_slow = config.slow_target
         self.slow_every = config.slow_target_update
@@ -66,26 +67,34 @@ class VFunction(nn.Module):
             state_dict[prefix + "_extra_state"] = state_dict.pop(prefix + "updates")
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def _value(self, traj: dict, slow: bool) -> torch.Tensor:
+    def _value(self, inputs: torch.Tensor, slow: bool) -> torch.Tensor:
         net = self.target_net if (slow and self.use_slow) else self.net
-        return net(nets.concat_inputs(traj, self.inputs)).mean
+        return net(inputs).mean
 
-    def return_and_baseline(self, traj: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """(λ-returns R [L, N], baseline v [L, N]), both from the slow target network."""
-        value = self._value(traj, slow=True)  # [L+1, N], symexp'd
+    def return_and_baseline(self, traj: dict, inputs: torch.Tensor | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(λ-returns R [L, N], baseline v [L, N]), both from the slow target network.
+
+        `inputs` is `concat_inputs(traj, self.inputs)` [L+1, N, D], if the caller already has it.
+        """
+        inputs = nets.concat_inputs(traj, self.inputs) if inputs is None else inputs
+        value = self._value(inputs, slow=True)  # [L+1, N], symexp'd
         reward = traj[f"reward_{self.name}"]
         disc = self.discount * traj["cont"][1:]
         return lambda_return(reward, value, disc, self.lam), value[:-1]
 
-    def train_step(self, traj: dict) -> tuple[dict[str, torch.Tensor], tuple | None]:
+    def train_step(self, traj: dict, inputs: torch.Tensor | None = None
+                   ) -> tuple[dict[str, torch.Tensor], tuple | None]:
         """Regress symlog(sg(R_t)) weighted by sg(weight_t); then maybe copy to the target.
 
         Returns the metrics and the (return, baseline) it regressed on, or None for the latter
-        when the slow net was just replaced (they are then stale for the actor).
+        when the slow net was just replaced (they are then stale for the actor). `inputs` as for
+        `return_and_baseline`.
         """
         traj = {k: v.detach() for k, v in traj.items()}
-        ret, base = self.return_and_baseline(traj)
-        dist = self.net(nets.concat_inputs({k: traj[k][:-1] for k in self.inputs}, self.inputs))
+        inputs = (nets.concat_inputs(traj, self.inputs) if inputs is None else inputs).detach()
+        ret, base = self.return_and_baseline(traj, inputs)
+        dist = self.net(inputs[:-1])
         loss = -(dist.log_prob(ret) * traj["weight"][:-1]).mean()
         metrics = self.opt.step(loss)
         copied = self._update_slow()
@@ -99,7 +108,7 @@ class VFunction(nn.Module):
 
     @torch.no_grad()
     def _update_slow(self) -> bool:
-        """Copies at critic updates 1, 101, 201, ... (spec §4.1); returns whether it copied.
+        """Copies at critic updates 1, 101, 201, ... (algorithm.md §7.1); returns whether it copied.
 
         A critic with a non-finite weight is not copied: the target keeps its weights, the copy
         stays due and is tried again at the next update, and `slow_skipped` counts the refusal.
@@ -117,10 +126,10 @@ class VFunction(nn.Module):
 
 
 class ImagActorCritic(nn.Module):
-    """An actor trained on imagined trajectories against several critics (spec §4.2).
+    """An actor trained on imagined trajectories against several critics (eq. 12, algorithm.md §7.2).
 
     `act_shape` is the action's shape: (A,) for env actions, (8, 8) for the
-    manager's codes. `discrete` picks the one-hot or the Normal actor; `grad`
+    manager's skills. `discrete` picks the one-hot or the Normal actor; `grad`
     is 'reinforce' or 'backprop'.
     """
 
@@ -142,7 +151,7 @@ class ImagActorCritic(nn.Module):
         self.retnorms = nn.ModuleDict({k: Normalize(**config.retnorm.to_dict()) for k in self.scales})
         self.scorenorms = nn.ModuleDict({k: Normalize(**config.scorenorm.to_dict()) for k in self.scales})
         self.advnorm = Normalize(**config.advnorm.to_dict())
-        # Entropy (spec §4.4): per-dimension scales over the action shape without the class axis
+        # Entropy (algorithm.md §7.4): per-dimension scales over the action shape without the class axis
         # for discrete actions, over the action dims for continuous ones.
         self.perdim = config.actent_perdim and (len(self.act_shape) > 1 if discrete else True)
         self.ent_shape = (self.act_shape[:-1] if discrete else self.act_shape) if self.perdim else ()
@@ -156,34 +165,36 @@ class ImagActorCritic(nn.Module):
         self.opt = Optimizer("actor", self.actor, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
 
     def policy(self, state: dict[str, torch.Tensor]):
-        """The action distribution at `state` (inputs are stop-gradiented, spec §3.3)."""
+        """The action distribution at `state` (inputs are stop-gradiented, algorithm.md §4)."""
         return self.actor(nets.concat_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
 
     def update(self, traj: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        # The networks' inputs [L+1, N, D], concatenated once for the critics and the actor.
+        inputs = nets.concat_inputs(traj, self.inputs)
         metrics, targets = {}, {}
         for name, critic in self.critics.items():
-            critic_metrics, targets[name] = critic.train_step(traj)
+            critic_metrics, targets[name] = critic.train_step(traj, inputs)
             metrics.update({f"{name}_{k}": v for k, v in critic_metrics.items()})
         total = 0.0
         for name, critic in self.critics.items():
             # REINFORCE needs no gradient through the return: reuse the critic's while still valid.
             reuse = self.grad == "reinforce" and targets[name] is not None
-            ret, base = targets[name] if reuse else critic.return_and_baseline(traj)
+            ret, base = targets[name] if reuse else critic.return_and_baseline(traj, inputs)
             ret_n = self.retnorms[name](ret)
             base_n = self.retnorms[name](base, update=False)
             score = self.scorenorms[name](ret_n - base_n)
             metrics.update(_stats(f"{name}_score", score))
             total = total + self.scales[name] * score
-        adv = self.advnorm(total)  # weighted sum, then EMA mean/std (spec §4.2 step 3)
+        adv = self.advnorm(total)  # weighted sum, then EMA mean/std (algorithm.md §7.2)
         metrics.update(_stats("adv", adv))
-        loss, actor_metrics = self._actor_loss(traj, adv)
+        loss, actor_metrics = self._actor_loss(traj, adv, inputs)
         metrics.update(actor_metrics)
         metrics.update(self.opt.step(loss))
         return metrics
 
-    def _actor_loss(self, traj: dict, adv: torch.Tensor):
-        states = {k: v[:-1] for k, v in traj.items() if k in self.inputs}
-        dist = self.policy(states)
+    def _actor_loss(self, traj: dict, adv: torch.Tensor, inputs: torch.Tensor | None = None):
+        inputs = nets.concat_inputs(traj, self.inputs) if inputs is None else inputs
+        dist = self.actor(inputs[:-1].detach())  # the policy's inputs are stop-gradiented, as in `policy`
         if self.grad == "reinforce":
             objective = dist.log_prob(traj["action"][:-1].detach()) * adv.detach()
         else:

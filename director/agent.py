@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from director import nets
 from director.dists import symlog
 from director.hardware import resolve_precision
 from director.optim import Optimizer
@@ -96,6 +97,27 @@ class LatentAgent:
         self.nets[name] = module
         return module
 
+    def compile_networks(self) -> None:
+        """`torch.compile` of the hot paths (config `compile`): the RSSM's posterior step (the observe
+        loop's body) and prior step (imagination's), and the layers of every MLP, encoder and decoder.
+
+        Each compiles at its first call, which makes the first train step slow (`director bench` reports
+        it), and is reused by later calls; a new input shape (the policy's batch, say) compiles once more.
+        """
+        # Every MLP shares its Sequential's code, and dynamo counts each instance and shape as a
+        # recompilation of that code: allow one per network and shape instead of the default 8.
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
+        torch._dynamo.config.accumulated_recompile_limit = max(
+            torch._dynamo.config.accumulated_recompile_limit, 4096)
+        rssm = self.wm.rssm
+        rssm._post_step = torch.compile(rssm._post_step)
+        rssm.img_step = torch.compile(rssm.img_step)
+        for module in self.nets.modules():
+            if isinstance(module, nets.MLP):
+                module.layers.compile()
+            elif isinstance(module, (nets.ConvEncoder, nets.ConvDecoder)):
+                module.net.compile()
+
     def autocast(self):
         if self.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
@@ -120,10 +142,12 @@ class LatentAgent:
             state = self.initial_state(len(is_first))
         elif isinstance(state, tuple):  # (latent, action, carry), as checkpoints of earlier versions hold it
             state = dict(zip(("latent", "action", "carry"), state))
-        with self.autocast():
-            embed = self.wm.encoder(data)
-            latent = self.wm.rssm.obs_step(state["latent"], state["action"], embed, data["is_first"])
-            outputs, carry = self.act(latent, state["carry"], is_first, mode, video)
+        # The policy runs in float32 whatever `precision` is: at the driver's few envs a step is bound by
+        # overhead, and autocast would cast every weight to bf16 again at each call (docs/benchmarks.md).
+        embed = self.wm.encoder(data)
+        latent = self.wm.rssm.obs_step(state["latent"], state["action"], embed, data["is_first"],
+                                       any_first=bool(is_first.any()))
+        outputs, carry = self.act(latent, state["carry"], is_first, mode, video)
         action = outputs["action"].float()
         numpy = {k: v.float().cpu().numpy() for k, v in outputs.items()}
         return numpy, {"latent": latent, "action": action, "carry": carry}

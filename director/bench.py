@@ -1,5 +1,7 @@
 """`director bench`: throughput and FLOPs of the agent's train step on synthetic data.
 
+(One file for one command: the synthetic batch, the FLOP accounting, the timing and the table serve only it.)
+
     director bench [--configs a b ...] [--agent director|dreamer] [--key value ...]
                    [--steps N] [--seconds S] [--warmup W] [--json FILE]
 
@@ -62,7 +64,7 @@ OPTIONS = {"steps": 10, "seconds": 60.0, "warmup": 2, "policy-steps": 200, "peak
 
 def synthetic_batch(obs_space: gym.spaces.Dict, act_space: ActionSpace, batch: int, length: int,
                     rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """A replay-shaped batch `{key: [B, T, ...]}` for the given spaces (spec §5 layout).
+    """A replay-shaped batch `{key: [B, T, ...]}` for the given spaces (the replay's layout).
 
     Observation keys (except `log_*`) get random values within their Box bounds
     (uint8 images uniform over 0..255, float vectors standard normal clipped to
@@ -293,8 +295,10 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     sync = _synchronizer(device)
     load_before = os.getloadavg()
 
-    flops = count_train_flops(agent, batch)  # also the first warm-up step
+    first = time.perf_counter()
+    flops = count_train_flops(agent, batch)  # also the first warm-up step (and any compilation)
     sync()
+    first_step = time.perf_counter() - first
     for _ in range(options["warmup"] - 1):
         agent.update(batch)
     sync()
@@ -333,14 +337,16 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
                   "stoch": config.rssm.stoch, "classes": config.rssm.classes,
                   "cnn_depth": config.encoder.cnn_depth, "train_every": every, "envs": envs},
         "params": params,
-        "machine": {"device": str(device), "cpu": _cpu_name(), "threads": torch.get_num_threads(),
+        "machine": {"device": str(device), "cpu": _cpu_name(),
+                    "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+                    "threads": torch.get_num_threads(),
                     "precision": agent.precision, "precision_config": config.precision,
-                    "precision_reason": agent.precision_reason, "torch": torch.__version__,
+                    "precision_reason": agent.precision_reason, "compile": config.compile, "torch": torch.__version__,
                     "python": platform.python_version(), "load_avg_before": list(load_before),
                     "load_avg_after": list(load_after),
                     # Linux reports kilobytes: the peak resident memory of this process so far.
                     "max_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20},
-        "train": {**train, "warmup": options["warmup"], "s_per_step": train["s_per_call"],
+        "train": {**train, "warmup": options["warmup"], "first_step_s": first_step, "s_per_step": train["s_per_call"],
                   "steps_per_s": train["calls_per_s"]},
         "policy": policy,
         "flops": {"train_step": flops["total"], "phases": flops["phases"], "forward": flops["forward"],
@@ -366,6 +372,7 @@ def format_table(r: dict[str, Any]) -> str:
     s, m, t, p, f = r["sizes"], r["machine"], r["train"], r["policy"], r["flops"]
     peak = r["matmul_peak"]
     load = " ".join(f"{x:.2f}" for x in m["load_avg_before"])
+    gpu = f"{m['gpu']}, " if m.get("gpu") else ""
     overrides = f", overrides {r['overrides']}" if r["overrides"] else ""
     peak_text = f"float32 {peak['float32_gflops']:.1f} GFLOP/s"
     if "bf16_gflops" in peak:
@@ -379,13 +386,15 @@ def format_table(r: dict[str, Any]) -> str:
                                                       if r["code"]["modified"] else ""))
                  if r["code"] else "not a git checkout"),
         ("params", ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in r["params"].items())),
-        ("machine", f"{m['device']} ({m['cpu']}), {m['threads']} thread(s), torch {m['torch']}, "
+        ("machine", f"{m['device']} ({gpu}{m['cpu']}), {m['threads']} thread(s), torch {m['torch']}, "
                     f"load avg {load}, peak memory {m['max_rss_gb']:.1f} GiB"),
         ("precision", f"{'float32' if m['precision'] == '32' else m['precision']} "
                       f"(precision {m['precision_config']}: {m['precision_reason']})"),
         ("train step", f"{t['s_per_step']:.3f} s/step = {t['steps_per_s']:.3f} steps/s (mean of {t['count']} "
                        f"after {t['warmup']} warm-up; min {t['s_min']:.3f} s, max {t['s_max']:.3f} s; "
                        f"CPU share {t['cpu_share']:.0%})"),
+        ("first step", f"{t['first_step_s']:.1f} s (the FLOP-counted warm-up step"
+                       + (", including torch.compile)" if m["compile"] else ")")),
         ("policy", f"{p['s_per_call'] * 1e3:.2f} ms/call at batch {p['batch']} = {p['calls_per_s']:.1f} "
                    f"calls/s = {p['env_steps_per_s']:.0f} env steps/s (mean of {p['count']}; "
                    f"CPU share {p['cpu_share']:.0%})"),

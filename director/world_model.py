@@ -1,9 +1,12 @@
-"""World model (spec §1): encoder, RSSM, decoder, reward and continue heads, loss, report.
+"""World model (paper eq. 2, docs/algorithm.md §1): encoder, RSSM, decoder, reward and continue heads, loss, report.
 
 Batches are batch-major: observations `[B, T, ...]`, latent states are dicts
 `{deter [B, T, D], stoch [B, T, S, C], logit [B, T, S, C]}`. The action stored
 at index t is the one that produced observation t (zeros at `is_first`), so
 `observe` feeds `action[t]` as the previous action together with `embed[t]`.
+
+The file is longer than most: its parts are built, trained and reported as one model, and `imagine`
+rolls any policy out in it.
 """
 
 from __future__ import annotations
@@ -16,7 +19,15 @@ import torch
 from torch import nn
 
 from director import nets
-from director.dists import MSEDist, OneHotDist, kl_onehot, mode_onehot, straight_through_onehot, unimix_probs
+from director.dists import (
+    MSEDist,
+    OneHotDist,
+    float32_linear,
+    kl_onehot,
+    mode_onehot,
+    straight_through_onehot,
+    unimix_probs,
+)
 from director.optim import AutoAdapt, Optimizer
 from director.trajectory import cumulative_weight
 
@@ -24,7 +35,7 @@ State = dict[str, torch.Tensor]
 
 
 def preprocess(batch: dict[str, Any], device: torch.device) -> dict[str, torch.Tensor]:
-    """Numpy batch -> tensors on `device` (spec §1.2): uint8 images to [0, 1], the rest float32.
+    """Numpy batch -> tensors on `device` (algorithm.md §1.2): uint8 images to [0, 1], the rest float32.
 
     `cont = 1 - is_terminal` is added; `log_*` keys are dropped.
     """
@@ -44,14 +55,17 @@ def preprocess(batch: dict[str, Any], device: torch.device) -> dict[str, torch.T
 
 def select_keys(shapes: dict[str, tuple], cnn_pattern: str, mlp_pattern: str,
                 mlp_ranks: tuple[int, ...]) -> tuple[list[str], list[str]]:
-    """Keys for the CNN (rank 3) and the MLP (ranks in `mlp_ranks`); regexes match at the start (§1.3)."""
+    """Keys for the CNN (rank 3) and the MLP (ranks in `mlp_ranks`); regexes match at the start (algorithm.md §1.2)."""
     cnn = [k for k, s in shapes.items() if len(s) == 3 and re.match(cnn_pattern, k)]
     mlp = [k for k, s in shapes.items() if len(s) in mlp_ranks and re.match(mlp_pattern, k)]
     return cnn, mlp
 
 
 class MultiEncoder(nn.Module):
-    """Observations -> embedding: CNN over the image keys (stacked on channels) ++ MLP over vectors (§1.3)."""
+    """Observations -> embedding: CNN over the image keys (stacked on channels) ++ MLP over vectors.
+
+    docs/algorithm.md §1.4.
+    """
 
     def __init__(self, shapes: dict[str, tuple], config):
         super().__init__()
@@ -83,7 +97,10 @@ class MultiEncoder(nn.Module):
 
 
 class MultiDecoder(nn.Module):
-    """Features -> a distribution per observation key: sigmoid CNN for images, MSE MLP heads for vectors (§1.5)."""
+    """Features -> a distribution per observation key: sigmoid CNN for images, MSE MLP heads for vectors.
+
+    docs/algorithm.md §1.4.
+    """
 
     def __init__(self, shapes: dict[str, tuple], feat_dim: int, config):
         super().__init__()
@@ -114,7 +131,7 @@ class MultiDecoder(nn.Module):
 
 
 class RSSM(nn.Module):
-    """Recurrent state-space model with discrete latents (spec §1.4)."""
+    """Recurrent state-space model with discrete latents (algorithm.md §1.3)."""
 
     def __init__(self, deter: int, stoch: int, classes: int, units: int, act_dim: int, embed_dim: int,
                  act: str = "elu", norm: str = "layer", unimix: float = 0.0, initial: str = "learned2"):
@@ -128,7 +145,6 @@ class RSSM(nn.Module):
         self.img_stats = nets.glorot_(nn.Linear(units, stoch * classes))
         self.obs_out = nets.Dense(deter + embed_dim, units, act, norm)
         self.obs_stats = nets.glorot_(nn.Linear(units, stoch * classes))
-        self.initial_mode = initial
         self.initial = nn.Parameter(torch.zeros(deter), requires_grad=initial == "learned2")
 
     @property
@@ -139,7 +155,7 @@ class RSSM(nn.Module):
         return OneHotDist(logit, self.unimix, event_dims=2)
 
     def _sample(self, logit: torch.Tensor, sample: bool = True) -> torch.Tensor:
-        """Straight-through one-hot sample (or the mode) of logits [..., S, C] (spec §1.1).
+        """Straight-through one-hot sample (or the mode) of logits [..., S, C] (algorithm.md §1.1).
 
         The same as `OneHotDist(logit, unimix).rsample()` without computing log-probabilities, which the
         RSSM's samples do not need (the KL works on the logits).
@@ -149,7 +165,7 @@ class RSSM(nn.Module):
         return straight_through_onehot(unimix_probs(logit, self.unimix))
 
     def _logit(self, layer: nn.Linear, hidden: torch.Tensor) -> torch.Tensor:
-        return layer(hidden).float().reshape(*hidden.shape[:-1], self.stoch, self.classes)
+        return float32_linear(layer, hidden).reshape(*hidden.shape[:-1], self.stoch, self.classes)
 
     def get_stoch(self, deter: torch.Tensor) -> torch.Tensor:
         """The prior's mode one-hot for a deter vector (initial state, goal decoding)."""
@@ -189,12 +205,15 @@ class RSSM(nn.Module):
         embed_in = self.obs_out.partial(embed, self.deter, self.deter + embed.shape[-1], bias=True)
         return action_in, embed_in
 
-    def _post_step(self, prev: State, init: State, is_first: torch.Tensor, action_in: torch.Tensor,
+    def _post_step(self, prev: State, init: State | None, is_first: torch.Tensor, action_in: torch.Tensor,
                    embed_in: torch.Tensor, sample: bool) -> State:
-        """One posterior step from projected inputs; at `is_first` the previous state is `init`."""
-        keep = 1.0 - is_first.float()
-        deter = prev["deter"] * _expand(keep, prev["deter"]) + init["deter"] * _expand(1.0 - keep, init["deter"])
-        stoch = prev["stoch"] * _expand(keep, prev["stoch"]) + init["stoch"] * _expand(1.0 - keep, init["stoch"])
+        """One posterior step from projected inputs; at `is_first` the previous state is `init`
+        (None: no row starts an episode)."""
+        deter, stoch = prev["deter"], prev["stoch"]
+        if init is not None:
+            keep = 1.0 - is_first.float()
+            deter = deter * _expand(keep, deter) + init["deter"] * _expand(1.0 - keep, init["deter"])
+            stoch = stoch * _expand(keep, stoch) + init["stoch"] * _expand(1.0 - keep, init["stoch"])
         stoch = stoch.reshape(*stoch.shape[:-2], -1)
         x = self.img_in.activate(self.img_in.partial(stoch.to(action_in.dtype), 0, stoch.shape[-1], False)
                                  + action_in)
@@ -204,13 +223,18 @@ class RSSM(nn.Module):
         return {"deter": deter, "stoch": self._sample(logit, sample), "logit": logit}
 
     def obs_step(self, prev: State, action: torch.Tensor, embed: torch.Tensor,
-                 is_first: torch.Tensor, sample: bool = True, init: State | None = None) -> State:
+                 is_first: torch.Tensor, sample: bool = True, init: State | None = None,
+                 any_first: bool = True) -> State:
         """Posterior step (s_{t-1}, a_{t-1}, e_t) -> s_t; at `is_first` the previous state is the initial
         state and the action zero. The posterior's deter is the prior's: the GRU step from (s_{t-1}, a_{t-1}).
 
-        `init` is the initial state for this batch, if the caller already has it.
+        `init` is the initial state for this batch, if the caller already has it; `any_first=False`
+        tells that no row starts an episode, so the initial state is not needed (the policy knows it
+        from the host's `is_first`).
         """
-        init = self.initial_state(is_first.shape) if init is None else init
+        if any_first and init is None:
+            init = self.initial_state(is_first.shape)
+        init = init if any_first else None
         action_in, embed_in = self._project_inputs(action, embed, is_first)
         return self._post_step(prev, init, is_first, action_in, embed_in, sample)
 
@@ -256,7 +280,7 @@ def _stack(states: list[State], dim: int) -> State:
 
 def balance_stats(pred: torch.Tensor, target: torch.Tensor, loss: torch.Tensor, thres: float,
                   name: str) -> dict[str, torch.Tensor]:
-    """Losses and accuracies on positive/negative targets (spec §1.7); NaN when a class is absent."""
+    """Losses and accuracies on positive/negative targets; NaN when a class is absent."""
     pos, neg = (target > thres).float(), (target <= thres).float()
     correct = ((pred > thres) == (target > thres)).float()
 
@@ -269,12 +293,12 @@ def balance_stats(pred: torch.Tensor, target: torch.Tensor, loss: torch.Tensor, 
 
 
 class WorldModel(nn.Module):
-    """Encoder + RSSM + decoder + reward and continue heads, trained with the loss of spec §1.7."""
+    """Encoder + RSSM + decoder + reward and continue heads, trained with the loss of eq. 2 (algorithm.md §1.5)."""
 
     def __init__(self, config, obs_space, act_dim: int):
         super().__init__()
         shapes = {k: tuple(v.shape) for k, v in obs_space.items() if not k.startswith("log_")}
-        enc_shapes = {**shapes, "reward": (), "is_terminal": ()}  # '.*' also selects them (spec §1.3)
+        enc_shapes = {**shapes, "reward": (), "is_terminal": ()}  # '.*' also selects them (algorithm.md §1.2)
         self.encoder = MultiEncoder(enc_shapes, config.encoder)
         r = config.rssm
         self.rssm = RSSM(r.deter, r.stoch, r.classes, r.units, act_dim, self.encoder.out_dim, r.act, r.norm,
@@ -292,7 +316,7 @@ class WorldModel(nn.Module):
 
     @staticmethod
     def _head(feat: int, c) -> nets.MLP:
-        return nets.MLP(feat, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale)
+        return nets.MLP(feat, (), c.layers, c.units, c.act, c.norm, c.dist, c.outscale, float32=True)
 
     def _scale(self, key: str) -> float:
         if key in ("kl", "reward", "cont"):
@@ -311,7 +335,7 @@ class WorldModel(nn.Module):
         cont_dist = self.heads["cont"](feat)
         losses["reward"] = -reward_dist.log_prob(data["reward"])
         losses["cont"] = -cont_dist.log_prob(data["cont"])
-        # KL balancing (spec §1.7): 0.8·KL(sg(post) || prior) + 0.2·KL(post || sg(prior)).
+        # KL balancing (algorithm.md §1.5): 0.8·KL(sg(post) || prior) + 0.2·KL(post || sg(prior)).
         b = self.kl_balance
         kl_value = kl_onehot(post["logit"], prior["logit"])
         kl_bal = b * kl_onehot(post["logit"].detach(), prior["logit"]) + \
@@ -352,7 +376,7 @@ class WorldModel(nn.Module):
 
     @torch.no_grad()
     def report(self, data: dict[str, torch.Tensor], autocast) -> dict[str, Any]:
-        """Loss metrics (no KL-scale update) and the open-loop video of spec §1.10."""
+        """Loss metrics (no KL-scale update) and the open-loop video (algorithm.md §1.8)."""
         with autocast():
             _, _, metrics = self.loss(data, update_kl=False)
             if not self.decoder.cnn_keys:
@@ -382,7 +406,7 @@ class WorldModel(nn.Module):
 
 def imagine(model: WorldModel, policy, start: State, is_terminal: torch.Tensor, horizon: int,
             discount: float) -> dict[str, torch.Tensor]:
-    """Rolls `policy` out in the model for `horizon` steps from `start` [N] (spec §3.3).
+    """Rolls `policy` out in the model for `horizon` steps from `start` [N] (algorithm.md §4).
 
     `policy(state, t) -> (action, extras)` is called on s_t for t = 0 .. H; extras
     (e.g. the goal in use) are stacked like the states. Returns a time-major trajectory

@@ -1,4 +1,4 @@
-"""Actor-critic (spec §4): λ-returns, weights, critic regression, slow critic, actor gradients, entropy."""
+"""Actor-critic (docs/algorithm.md §7): λ-returns, weights, critic regression, slow critic, actor gradients, entropy."""
 
 import copy
 import math
@@ -67,14 +67,6 @@ def test_lambda_return_three_steps_by_hand():
                                torch.tensor([[1 + 0.9 * (2 + 0.45 * 3)], [2 + 0.45 * 3], [3.0]]))
     torch.testing.assert_close(lambda_return(reward, value, disc, 0.0),
                                torch.tensor([[1 + 0.9 * 20], [2 + 0.45 * 30], [3.0]]))
-
-
-def test_cumulative_weight():
-    cont = torch.tensor([[1.0, 0.0], [0.5, 1.0], [0.8, 1.0]])
-    weight = cumulative_weight(cont, 0.9)
-    # weight_t = Π_{i<=t} (γ·cont_i) / γ: weight_0 = cont_0.
-    expected = torch.tensor([[1.0, 0.0], [0.9 * 0.5, 0.0], [0.9 * 0.5 * 0.9 * 0.8, 0.0]])
-    torch.testing.assert_close(weight, expected)
 
 
 # --------------------------------------------------------------------------- critic

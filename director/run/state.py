@@ -1,4 +1,5 @@
-"""What a checkpoint of a training run holds: a registry of named parts, saved and restored by one loop.
+"""What a checkpoint of a training run holds: a registry of named parts, saved and restored by one loop,
+and resuming a run from its newest checkpoint.
 
 Each part has `state_dict()` and `load_state_dict(state)`: the agents, replays, driver and episode
 statistics are parts themselves; the small adapters below make parts of the loop's counters,
@@ -7,6 +8,7 @@ torch's random generators, the metrics gathered since the last log line and the 
 
 from __future__ import annotations
 
+import pathlib
 from collections import defaultdict
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -14,8 +16,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from director.checkpoint import CheckpointError, load_into
-from director.logger import to_scalar
+from director.checkpoint import CheckpointDir, CheckpointError, load_into
+from director.logger import Logger, to_scalar
 
 
 class Part(Protocol):
@@ -51,6 +53,30 @@ class RunState:
                 self.missing[name]()
             else:
                 load_into(part, state[name], name)
+
+
+def restore(state: RunState, checkpoints: CheckpointDir, device: str | torch.device) -> pathlib.Path | None:
+    """Loads the newest usable checkpoint into `state`; returns its path, or None when there is none.
+
+    A newer checkpoint that cannot be loaded into `state` is renamed aside (CheckpointDir.load_latest);
+    nothing else is written.
+    """
+    found = checkpoints.load_latest(map_location=device, use=state.load_state_dict)
+    return found[0] if found is not None else None
+
+
+def resume_logs(logger: Logger, step: int, restored: pathlib.Path | None) -> None:
+    """Drops the metric records after the restored `step` and says so.
+
+    Without a checkpoint every record is dropped: they belong to a run that died before its first
+    checkpoint and whose steps are about to be taken again.
+    """
+    dropped = logger.resume(step)
+    if restored is not None:
+        print(f"[train] resumed from {restored.name} at step {step:,}"
+              + (f" ({dropped} metric records after it dropped)" if dropped else ""))
+    elif dropped:
+        print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
 
 
 def keep() -> None:
