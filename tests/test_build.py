@@ -33,5 +33,5 @@ def test_device_resolution():
     assert resolve_device("cpu") == torch.device("cpu")
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
     if not torch.cuda.is_available():
-        with pytest.raises(RuntimeError, match="CUDA is not available"):
+        with pytest.raises(cfg.ConfigError, match="CUDA is not available; use --device cpu or auto"):
             resolve_device("cuda:0")

@@ -20,7 +20,7 @@ from director.spaces import ActionSpace
 # Small enough for one update per preset in well under a second.
 TINY = {"rssm.deter": 32, "batch_size": 2, "replay.chunk": 6, "worker_report_horizon": 2, "env.length": 12,
         "device": "cpu", "threads": 1}
-PRESETS = [name for name in cfg.presets() if name not in ("defaults", "debug")]
+PRESETS = [name for name in cfg.presets() if name not in (*cfg.NOT_PRESETS, "debug")]
 
 
 @pytest.fixture(scope="module")
