@@ -61,14 +61,27 @@ def test_tensorboard_writes_that_raise_enospc_are_storage_errors(tmp_path, monke
     from tensorboard.summary.writer import record_writer
 
     from director.checkpoint import StorageError
-    from director.logger import TensorBoardOutput
-    output = TensorBoardOutput(tmp_path)
+    from director.logger import Logger
+    logger = Logger(tmp_path, terminal=False)
+    logger.log(0, {"a": 0.0})
+    logger.flush()  # the event file is open
 
     def full(self, data):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
     monkeypatch.setattr(record_writer.RecordWriter, "write", full)
-    output(1, {"a": 1.0})  # queued: the writer thread fails in the background
-    with pytest.raises(StorageError, match=f"cannot write TensorBoard events to {tmp_path}: the disk is full"):
-        output.flush()
-    with pytest.raises(StorageError):
-        output.close()
+    message = f"cannot write TensorBoard events to {tmp_path}: the disk is full"
+    with pytest.raises(StorageError, match=message):
+        logger.log(1, {"a": 1.0})  # queued: the writer thread fails in the background
+        logger.flush()
+    with pytest.raises(StorageError, match=message):
+        logger.close()
+    logger.close(quiet=True)  # while another error is reported, closing adds none
+
+
+def test_an_output_that_never_wrote_leaves_no_event_file(tmp_path):
+    from director.logger import Logger
+    logger = Logger(tmp_path, terminal=False)
+    logger.resume(10)
+    logger.flush()
+    logger.close()
+    assert list(tmp_path.iterdir()) == []
