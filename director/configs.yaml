@@ -162,7 +162,7 @@ ranges:
   loss_scales\..*: '[0, inf)'
   .*_opt\.lr: '(0, inf)'
   .*_opt\.eps: '(0, inf)'
-  .*_opt\.clip: '(0, inf)'
+  .*_opt\.clip: '[0, inf)'     # 0: no clipping
   .*_opt\.wd: '[0, inf)'
   (wmkl|actent|goal_beta)\.target: '(-inf, inf)'
   (wmkl|actent|goal_beta)\.(scale|min|max|vel): '[0, inf)'
