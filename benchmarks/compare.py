@@ -41,7 +41,7 @@ OPTIONS = {"rounds": 5, "steps": 2, "warmup": 2, "keep": ""}
 # ---------------------------------------------------------------------------
 # The worker: runs inside the exported revision (its `director` comes first on PYTHONPATH).
 
-def _build(presets: list[str], overrides: dict):
+def build_agent(presets: list[str], overrides: dict):
     """(agent, batch) with whichever API the revision has."""
     from director import config as cfg
     config = cfg.build(presets, overrides)
@@ -70,7 +70,7 @@ def _build(presets: list[str], overrides: dict):
 def worker() -> None:
     request = json.loads(sys.stdin.readline())
     import torch
-    agent, batch = _build(request["presets"], request["overrides"])
+    agent, batch = build_agent(request["presets"], request["overrides"])
     update = agent.update if hasattr(agent, "update") else agent.train  # `train(batch)` before the Agent protocol
     for _ in range(request["warmup"]):
         update(batch)

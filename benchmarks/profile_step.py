@@ -2,6 +2,7 @@
 
     python benchmarks/profile_step.py --configs bench_medium --threads 1
     python benchmarks/profile_step.py --configs pinpad small --precision bf16 --steps 2 --rows 30
+    PYTHONPATH=OLD_EXPORT python benchmarks/profile_step.py ...   # an older revision (see compare.py)
 
 Presets and `--key value` overrides are config values as for `director bench`; the options of this script:
 
@@ -19,10 +20,10 @@ import sys
 import time
 
 import torch
+from compare import build_agent  # this folder's compare.py: builds the agent with any revision's API
 from torch.profiler import ProfilerActivity, profile
 
 from director import config as cfg
-from director.bench import prepare
 
 OPTIONS = {"steps": 1, "warmup": 2, "rows": 25}
 
@@ -62,14 +63,15 @@ def main(argv: list[str]) -> int:
         if key in overrides:
             options[key] = cfg.coerce(f"--{key}", overrides.pop(key), default)
     config = cfg.build(names or ["pinpad", "small"], overrides)
-    agent, batch, device, _ = prepare(config)
+    agent, batch = build_agent(names or ["pinpad", "small"], overrides)
+    update = agent.update if hasattr(agent, "update") else agent.train  # `train(batch)` before the Agent protocol
     for _ in range(options["warmup"]):
-        agent.update(batch)
+        update(batch)
     steps = options["steps"]
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         begin = time.perf_counter()
         for _ in range(steps):
-            agent.update(batch)
+            update(batch)
         wall = (time.perf_counter() - begin) / steps
     events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
     by_kind: dict[str, float] = {}
@@ -80,7 +82,7 @@ def main(argv: list[str]) -> int:
         calls += event.count
     ops_total = sum(by_kind.values())
     print(f"config: presets {' '.join(names or ['pinpad', 'small'])}, overrides {overrides}, "
-          f"precision {config.precision}, threads {torch.get_num_threads()}, device {device}")
+          f"precision {getattr(agent, 'precision', config.precision)}, threads {torch.get_num_threads()}")
     print(f"wall time per step (under the profiler): {wall:.3f} s; aten op calls per step: {calls / steps:,.0f}")
     print("self CPU time per step by kind:")
     for kind, seconds in sorted(by_kind.items(), key=lambda kv: -kv[1]):
