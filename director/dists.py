@@ -27,15 +27,8 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 
 
 def _sum_event(x: torch.Tensor, event_dims: int) -> torch.Tensor:
-    """Sums the last `event_dims` axes of `x` (none when 0).
-
-    The axes are flattened into one first: the gradient of a sum is the output's gradient broadcast over
-    the summed axes, and an elementwise op on a broadcast whose innermost axis is short (an image's 3
-    channels) runs about 10x slower than on one long axis (docs/benchmarks.md).
-    """
-    if event_dims == 0:
-        return x
-    return x.flatten(-event_dims).sum(-1) if event_dims > 1 else x.sum(-1)
+    """Sums the last `event_dims` axes of `x` (none when 0)."""
+    return x.sum(dim=tuple(range(-event_dims, 0))) if event_dims > 0 else x
 
 
 def _independent(base, event_dims: int):
