@@ -53,11 +53,21 @@ def preprocess(batch: dict[str, Any], device: torch.device) -> dict[str, torch.T
     return out
 
 
+STEP_KEYS = ("reward", "is_first", "is_last", "is_terminal")  # what the driver adds to the env's observations
+
+
 def select_keys(shapes: dict[str, tuple], cnn_pattern: str, mlp_pattern: str,
                 mlp_ranks: tuple[int, ...]) -> tuple[list[str], list[str]]:
-    """Keys for the CNN (rank 3) and the MLP (ranks in `mlp_ranks`); regexes match at the start (algorithm.md §1.2)."""
-    cnn = [k for k, s in shapes.items() if len(s) == 3 and re.match(cnn_pattern, k)]
-    mlp = [k for k, s in shapes.items() if len(s) in mlp_ranks and re.match(mlp_pattern, k)]
+    """Keys for the CNN (rank 3) and the MLP (ranks in `mlp_ranks`) (algorithm.md §1.2).
+
+    A pattern is a regex matched at the start of the key, or `auto`: every key of the observation
+    space, so images go to the CNN and vectors to the MLP, without the driver's reward and flags.
+    """
+    def chosen(pattern: str, key: str) -> bool:
+        return key not in STEP_KEYS if pattern == "auto" else re.match(pattern, key) is not None
+
+    cnn = [k for k, s in shapes.items() if len(s) == 3 and chosen(cnn_pattern, k)]
+    mlp = [k for k, s in shapes.items() if len(s) in mlp_ranks and chosen(mlp_pattern, k)]
     return cnn, mlp
 
 
@@ -104,7 +114,7 @@ class MultiDecoder(nn.Module):
 
     def __init__(self, shapes: dict[str, tuple], feat_dim: int, config):
         super().__init__()
-        shapes = {k: v for k, v in shapes.items() if k not in ("reward", "is_first", "is_last", "is_terminal")}
+        shapes = {k: v for k, v in shapes.items() if k not in STEP_KEYS}
         self.cnn_keys, self.mlp_keys = select_keys(shapes, config.cnn_keys, config.mlp_keys, (1,))
         self.shapes = shapes
         if self.cnn_keys:

@@ -166,6 +166,24 @@ def test_module_shapes_image_and_vectors():
     assert only.decoder.mlp_keys == ["vec"]
 
 
+def test_auto_keys_follow_the_observation_space():
+    # The default `auto`: images to the CNN, vectors (and scalars) to the encoder's MLP, rank-1 vectors to the
+    # decoder's; never the reward or the flags the driver adds. No suite preset is needed.
+    config = cfg.build(["debug"], {"agent": "dreamer"})
+    assert config.encoder.cnn_keys == config.encoder.mlp_keys == "auto"
+    model = WorldModel(config, vector_space(), ACT)
+    assert model.encoder.cnn_keys == ["image"] and model.encoder.mlp_keys == ["speed", "vec"]
+    assert model.encoder.mlp.in_dim == 1 + 5
+    assert model.decoder.cnn_keys == ["image"] and model.decoder.mlp_keys == ["vec"]
+    vectors_only = gym.spaces.Dict({"vector": gym.spaces.Box(-1, 1, (4,), np.float32)})  # e.g. gym:CartPole-v1
+    model = WorldModel(config, vectors_only, ACT)
+    assert model.encoder.cnn_keys == [] and model.encoder.mlp_keys == ["vector"]
+    assert not hasattr(model.decoder, "cnn") and model.decoder.mlp_keys == ["vector"]
+    # A preset's patterns still win over auto.
+    model = WorldModel(make_config(), vector_space(), ACT)
+    assert model.encoder.mlp_keys == [] and model.decoder.mlp_keys == []
+
+
 # --------------------------------------------------------------------------- RSSM
 
 

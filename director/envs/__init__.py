@@ -156,7 +156,6 @@ register(Suite(
     pattern=r"dmlab_\w+",
     factory="director.envs.dmlab:make",
     tasks=importlib.import_module("director.envs.dmlab").TASKS,
-    extra="dmlab",
 ))
 
 register(Suite(
