@@ -5,9 +5,16 @@ to `size`; any other Box becomes the float32 vector `vector`; a Dict keeps its
 keys with the same rules per entry. Actions: Discrete(n) (any start) or a Box
 normalised to [-1, 1]. Other spaces raise EnvError. `repeat` > 1 repeats
 actions with summed rewards. The env's own time limit, if registered, stays.
+
+`gym:mymodule:MyEnv-v0` imports `mymodule` (from the working directory too), which
+registers `MyEnv-v0`; `adapt(env)` wraps an env built by the user's own code
+(the Python API's `env_fn`). docs/custom_envs.md shows all three.
 """
 
 from __future__ import annotations
+
+import os
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -19,10 +26,11 @@ TASKS = ("gym:CartPole-v1",)  # an example: any registered id works
 PATTERN = r"gym:.+"
 
 
-class ShiftDiscrete(gym.ActionWrapper):
+class ShiftDiscrete(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """Discrete(n, start=s) seen as Discrete(n) starting at 0."""
 
     def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
         super().__init__(env)
         self._start = int(env.action_space.start)
         self.action_space = gym.spaces.Discrete(int(env.action_space.n))
@@ -56,8 +64,23 @@ def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None) -> 
             gym.register_envs(ale_py)
         except ImportError:
             raise EnvError(f"'{task}' needs ale-py: install the 'atari' extra") from None
+    if ":" in env_id:  # `module:Id` imports the module that registers Id; look in the working directory too
+        importable_working_directory()
     try:
         env = gym.make(env_id)
     except gym.error.Error as error:
         raise EnvError(f"cannot make Gymnasium env '{env_id}': {error}") from None
+    except ModuleNotFoundError:
+        raise EnvError(f"cannot make Gymnasium env '{env_id}': no module '{env_id.split(':')[0]}' in the working "
+                       f"directory {os.getcwd()} or on the Python path") from None
     return SeedFirstReset(adapt(env, size, repeat), seed)
+
+
+def importable_working_directory() -> None:
+    """Puts the working directory on `sys.path`, as `python -m` does, so `gym:mymodule:MyEnv-v0` finds mymodule.py.
+
+    A console script such as `director` does not have it there; env worker processes call this too.
+    """
+    cwd = os.getcwd()
+    if cwd not in sys.path and "" not in sys.path:
+        sys.path.insert(0, cwd)

@@ -64,13 +64,14 @@ def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return resized.reshape(height, width, image.shape[2])
 
 
-class ActionRepeat(gym.Wrapper):
+class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Repeats each action `repeat` times, summing the rewards; stops early at an episode end.
 
     The observation and info are those of the last inner step.
     """
 
     def __init__(self, env: gym.Env, repeat: int):
+        gym.utils.RecordConstructorArgs.__init__(self, repeat=repeat)
         super().__init__(env)
         if int(repeat) < 1:
             raise EnvError(f"action repeat must be >= 1, got {repeat}")
@@ -86,10 +87,11 @@ class ActionRepeat(gym.Wrapper):
         return obs, total, terminated, truncated, info
 
 
-class SeedFirstReset(gym.Wrapper):
+class SeedFirstReset(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Passes `seed` to the first reset that is called without one; later resets continue the env's RNG."""
 
     def __init__(self, env: gym.Env, seed: int | None):
+        gym.utils.RecordConstructorArgs.__init__(self, seed=seed)
         super().__init__(env)
         self._seed = None if seed is None else int(seed)
 
@@ -98,7 +100,7 @@ class SeedFirstReset(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-class NormalizeAction(gym.ActionWrapper):
+class NormalizeAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """A Box action space seen as [-1, 1]: a -> low + (a + 1) / 2 · (high − low).
 
     Dimensions whose bounds are not both finite pass through unchanged. Values
@@ -106,6 +108,7 @@ class NormalizeAction(gym.ActionWrapper):
     """
 
     def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
         super().__init__(env)
         space = env.action_space
         if not isinstance(space, gym.spaces.Box):
@@ -127,7 +130,7 @@ def _is_image(space: gym.Space) -> bool:
             and (len(space.shape) == 2 or (len(space.shape) == 3 and space.shape[-1] in (1, 3, 4))))
 
 
-class DictObservation(gym.ObservationWrapper):
+class DictObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Box or Dict observations in the registry's layout.
 
     An image (uint8 Box [h, w] or [h, w, C], C in 1, 3, 4) is resized to `size`
@@ -137,6 +140,7 @@ class DictObservation(gym.ObservationWrapper):
     """
 
     def __init__(self, env: gym.Env, size: tuple[int, int]):
+        gym.utils.RecordConstructorArgs.__init__(self, size=tuple(size))
         super().__init__(env)
         space = env.observation_space
         if isinstance(space, gym.spaces.Dict):

@@ -121,7 +121,7 @@ def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, 
     return Trainer(make_agent(config, driver.obs_space, driver.act_space, device),
                    RandomAgent(driver.act_space, config.seed), replay, driver, logger,
                    ckpt.CheckpointDir(logdir / "checkpoints", t.keep_checkpoints), settings(config), episodes,
-                   eval_replay=eval_replay, device=device, config=config.to_dict())
+                   eval_replay=eval_replay, device=device, config=config.to_dict(), task=config.task)
 
 
 def train(config) -> None:

@@ -4,7 +4,7 @@
 the task's episode metrics add (Crafter: its score over all episodes so far, see
 `director.envs.episode_metrics`). `VideoRecorder` keeps env 0's frames of one episode when a video
 is due, with the images the policy shows (`log_<name>` outputs, e.g. Director's decoded goal)
-next to them.
+next to them. `EpisodeLengths` stops a run early whose episodes are too short for the replay.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
+
+from director.config import ConfigError
 
 
 class EpisodeStats:
@@ -117,3 +119,39 @@ class VideoRecorder:
         videos = {k: np.stack(v) for k, v in self.frames.items()}
         self.frames = None
         return videos
+
+
+class ShortEpisodes(ConfigError):
+    """Most episodes are shorter than `replay.chunk`, so the replay would keep almost none of them."""
+
+
+class EpisodeLengths:
+    """Lengths (transitions, the reset included) of the episodes the prefill plays.
+
+    The replay keeps only episodes of at least `chunk` transitions. Once `sample` episodes have
+    finished, `check()` raises ShortEpisodes when more than half of them were shorter, naming a chunk
+    that keeps 90% of them, instead of letting the prefill wait for the rare long episode.
+    """
+
+    def __init__(self, chunk: int, task: str, sample: int = 8):
+        self.chunk, self.task, self.sample = chunk, task, sample
+        self.current: dict[int, int] = {}
+        self.lengths: list[int] = []
+
+    def add(self, transition: dict, worker: int) -> None:
+        self.current[worker] = 1 if transition["is_first"] else self.current.get(worker, 0) + 1
+        if transition["is_last"]:
+            self.lengths.append(self.current.pop(worker))
+
+    def check(self) -> None:
+        if len(self.lengths) < self.sample:
+            return
+        lengths = np.asarray(self.lengths)
+        short = int((lengths < self.chunk).sum())
+        if 2 * short <= len(lengths):
+            return
+        works = max(2, int(np.quantile(lengths, 0.1)))
+        raise ShortEpisodes(
+            f"{short} of the first {len(lengths)} episodes of {self.task} are shorter than replay.chunk={self.chunk} "
+            f"steps (median {int(np.median(lengths))}), and the replay keeps only episodes of at least a chunk; "
+            f"--replay.chunk {works} keeps 90% of them")

@@ -26,7 +26,7 @@ from director.logger import Logger
 from director.replay import Replay
 from director.run.control import Clocks, Rate, Settings, StopSignals
 from director.run.driver import Driver
-from director.run.episodes import EpisodeStats, VideoRecorder
+from director.run.episodes import EpisodeLengths, EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
 from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep, resume
 
@@ -44,7 +44,8 @@ class Phase:
 class Trainer:
     def __init__(self, agent: Agent, random_agent: Agent, replay: Replay, driver: Driver, logger: Logger,
                  checkpoints: ckpt.CheckpointDir, settings: Settings, episodes: EpisodeStats,
-                 eval_replay: Replay | None = None, device: str | torch.device = "cpu", config: dict | None = None):
+                 eval_replay: Replay | None = None, device: str | torch.device = "cpu", config: dict | None = None,
+                 task: str = "the task"):
         self.agent, self.random_agent, self.replay, self.eval_replay = agent, random_agent, replay, eval_replay
         self.driver, self.logger, self.checkpoints, self.settings = driver, logger, checkpoints, settings
         self.episodes, self.device = episodes, device
@@ -58,6 +59,7 @@ class Trainer:
         self.phase: Phase | None = None
         self._rate = Rate()
         self._record = [self._count, replay.add, self._add_episode]  # per transition while the replay fills
+        self._lengths = EpisodeLengths(replay.chunk, task)  # the prefills stop early when episodes are too short
         self._periodic = [self._video_if_due, self._log_if_due]
         driver.on_step(lambda transition, worker: [f(transition, worker) for f in self.phase.on_transition])
         self.state = RunState()
@@ -99,8 +101,9 @@ class Trainer:
             return len(steps) >= fill and replay.episodes > 0
 
         self.driver.reset()
-        self._run(Phase("eval prefill", self.random_agent, [replay.add, lambda t, worker: steps.append(worker)],
-                        [], done))
+        self._run(Phase("eval prefill", self.random_agent,
+                        [replay.add, self._lengths.add, lambda t, worker: steps.append(worker)],
+                        [self._lengths.check], done))
         self.driver.reset()  # the train replay starts from fresh episodes
 
     def _prefill(self) -> None:
@@ -108,7 +111,8 @@ class Trainer:
         s = self.settings
         if self.step < s.train_fill or not self.replay.episodes:
             print(f"[train] prefilling the replay with the random agent ({s.train_fill:,} steps)")
-            self._run(Phase("prefill", self.random_agent, self._record, self._periodic,
+            self._run(Phase("prefill", self.random_agent, self._record + [self._lengths.add],
+                            self._periodic + [self._lengths.check],
                             lambda: self.step >= s.steps or (self.step >= s.train_fill and self.replay.episodes > 0)))
         for _ in range(s.pretrain if self.replay.episodes else 0):
             self._update()
