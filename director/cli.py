@@ -1,58 +1,82 @@
 """Command line of director.
 
-    director train [--configs a b] [--key.sub value ...]   train (or resume) a run
+    director train [--configs a b] [--config my.yaml] [--key.sub value ...]   train (or resume) a run
     director eval  --logdir X [--episodes N] [--video]     evaluate a trained agent
     director viz   --logdir X [Y ...] [--out FILE]         learning curves and goal strips
     director bench [--configs ...] [--agent A]             throughput of the train and policy steps
     director envs  [REGEX]                                 list tasks and their spaces
+    director keys  [REGEX]                                 config keys with their defaults and meaning
 
-Every `--key value` of `train` is a config override (see director/configs.yaml);
-`--steps N` is short for `--train.steps N`.
+`director train --help` explains presets and overrides; `director COMMAND --help`
+describes each command; `director --version` prints the version.
 """
 
 from __future__ import annotations
 
 import argparse
-import pathlib
 import re
 import sys
 
+from director import __version__
 from director import config as cfg
 from director.checkpoint import CheckpointError, StorageError
 
-DEFAULT_PRESETS = ("pinpad", "small")
 ALIASES = {"steps": "train.steps"}
 
+TRAIN_HELP = r"""usage: director train [--configs PRESET ...] [--config FILE ...] [--KEY VALUE ...]
 
-def resolve_run(argv: list[str]) -> tuple[cfg.Config, pathlib.Path]:
-    """The config of a run and its logdir; an existing logdir's saved config wins.
+Trains an agent, or continues the run when its logdir exists. Prints a progress bar
+(env steps, updates, rate, ETA, latest score and losses), a line of metrics every
+`train.log_seconds` seconds, and writes checkpoints, metrics.jsonl and TensorBoard
+events to the logdir (default logdir/<agent>_<task>).
 
-    On an existing logdir the saved config is the base; presets and overrides
-    given on this command line are applied on top and each change is reported.
-    """
+examples:
+  director train --task pinpad_three --steps 20000
+  director train --task gym:CartPole-v1 --replay.chunk 16 --steps 20000
+  director train --configs loconav --task loconav_ant_maze_m --logdir runs/ant
+  director train --config my.yaml --rssm.deter 512 --'.*\.units' 128
+
+presets (--configs a b applies them in order over the defaults; without --configs:
+`small` on a CPU, none on a GPU):
+{presets}
+
+frequent keys (--KEY VALUE sets one value; a key may be a regex over dotted paths):
+{keys}
+
+--config FILE     a YAML mapping of keys to values (nested, dotted or regex keys),
+                  applied after the presets and before the --KEY VALUE overrides
+--steps N         short for --train.steps N
+Every key, its default and its meaning: `director keys [REGEX]` or docs/config_keys.md.
+"""
+
+FREQUENT_KEYS = ("task", "agent", "logdir", "train.steps", "device", "precision", "seed", "env.amount",
+                 "train.train_every", "batch_size", "replay.chunk", "logger.outputs")
+
+
+def train_help() -> str:
+    from director import config_docs
+    presets = "\n".join(f"  {name:25s} {line}" for name, line in config_docs.preset_lines().items())
+    keys = "\n".join(f"  --{key:20s} {config_docs.summary(key)}" for key in FREQUENT_KEYS)
+    return TRAIN_HELP.format(presets=presets, keys=keys)
+
+
+def split_train_args(argv: list[str]) -> tuple[list[str], dict, list[str]]:
+    """(presets, overrides, config files) of `director train`'s arguments."""
     names, overrides = cfg.parse_overrides(argv, ALIASES)
-    requested = cfg.build(names or DEFAULT_PRESETS, overrides)
-    logdir = pathlib.Path(requested.logdir or f"logdir/{requested.agent}_{requested.task}")
-    saved_path = logdir / "config.yaml"
-    if saved_path.exists():
-        saved = cfg.Config.load(saved_path)
-        config = saved
-        blocks = cfg.presets()
-        for name in names:
-            config = config.update(blocks[name], source=f"preset '{name}'")
-        config = config.update(overrides)
-        config = config.update({"logdir": str(logdir)})
-        changes = saved.diff(config)
-        print(f"[config] continuing the run in {logdir} with its saved config")
-        for key, (old, new) in changes.items():
-            print(f"[config] {key}: {old!r} -> {new!r} (changed by this command line)")
-    else:
-        config = requested.update({"logdir": str(logdir)})
-    cfg.check_values(config)
-    return config, logdir
+    files = overrides.pop("config", [])
+    return names, overrides, files if isinstance(files, list) else [files]
+
+
+def resolve_run(argv: list[str]):
+    """(config, logdir) of `director train ARGV` (director/run/resolve.py)."""
+    from director.run import resolve
+    return resolve.resolve_run(*split_train_args(argv))
 
 
 def cmd_train(argv: list[str]) -> int:
+    if "-h" in argv or "--help" in argv:
+        print(train_help())
+        return 0
     config, logdir = resolve_run(argv)
     config.save(logdir / "config.yaml")
     from director.run.build import train
@@ -87,7 +111,8 @@ def cmd_envs(argv: list[str]) -> int:
                 print(f"  {task:32s} obs: {obs} | action: {env.action_space}")
                 env.close()
             except Exception as error:  # a broken install should not hide the other tasks
-                print(f"  {task:32s} cannot be built: {type(error).__name__}: {error}")
+                first = (str(error).strip().splitlines() or [""])[0]
+                print(f"  {task:32s} cannot be built: {type(error).__name__}: {first[:80]}")
     return 0
 
 
@@ -106,11 +131,28 @@ def cmd_bench(argv: list[str]) -> int:
     return bench_main(argv)
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "viz": cmd_viz, "bench": cmd_bench, "envs": cmd_envs}
+def cmd_keys(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="director keys", description="Config keys, their defaults and meaning.")
+    parser.add_argument("pattern", nargs="?", default=".*", help="regex searched in the dotted keys")
+    args = parser.parse_args(argv)
+    from director import config_docs
+    pattern = re.compile(args.pattern)
+    defaults = cfg.defaults().flat
+    for key, value in defaults.items():
+        if pattern.search(key):
+            print(f"{key} = {value!r}\n    {config_docs.describe(key)}")
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "viz": cmd_viz, "bench": cmd_bench, "envs": cmd_envs,
+            "keys": cmd_keys}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-V", "--version"):
+        print(f"director {__version__}")
+        return 0
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         if argv and argv[0] not in ("-h", "--help"):
             print(f"unknown command '{argv[0]}'; known: {', '.join(COMMANDS)}", file=sys.stderr)

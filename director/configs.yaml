@@ -5,7 +5,8 @@
 # command line (`--configs a b`), then `--key.sub value` overrides. Keys inside
 # a preset may be regular expressions over dotted paths (`.*\.units: 64`);
 # every key must exist in `defaults` and every value must have its type.
-# docs/configs.md explains the keys that differ from the reference.
+# docs/configs.md explains the keys that differ from the reference; docs/config_keys.md (generated from
+# config_docs.yaml) describes every key.
 
 defaults:
   task: pinpad_three
@@ -49,7 +50,9 @@ defaults:
     eval_fill: 10000
     pretrain: 1
     log_every: 10000
+    log_seconds: 30          # also log every 30 s; 0 = on the step clock only
     save_every: 30000        # checkpoint period
+    save_seconds: 600        # also save every 10 minutes; 0 = on the step clock only
     video_every: 30000       # period of the episode videos (env 0's next episode)
     report_every: 0          # agent reports (open-loop and goal videos); 0 = with every log
     keep_checkpoints: 3
@@ -58,6 +61,11 @@ defaults:
     log_keys_sum: '^$'
     log_keys_mean: '^$'
     log_keys_max: '^$'
+
+  logger:
+    outputs: [terminal, jsonl, tensorboard]   # any of terminal, jsonl, tensorboard, csv, wandb
+    progress: true           # live progress bar on stderr when it is a terminal
+    wandb_project: director
 
   # World model (docs/algorithm.md §1).
   rssm: {units: 1024, deter: 1024, stoch: 32, classes: 32, act: elu, norm: layer, initial: learned2, unimix: 0.0}
@@ -160,7 +168,8 @@ debug:
   threads: 1
   precision: '32'             # the same numbers on every machine, with or without native bf16
   env: {length: 100, restart: false, amount: 2, parallel: none}
-  train: {save_every: 300, video_every: 300, log_every: 300, train_fill: 100, eval_fill: 100, train_every: 30, train_steps: 1}
+  train: {save_every: 300, video_every: 300, log_every: 300, train_fill: 100, eval_fill: 100, train_every: 30, train_steps: 1,
+          log_seconds: 0, save_seconds: 0}
   batch_size: 8
   replay: {size: 500, chunk: 12}
   encoder.cnn_depth: 16

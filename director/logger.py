@@ -1,4 +1,5 @@
-"""One `log(step, metrics)` call feeds the terminal, metrics.jsonl and TensorBoard.
+"""One `log(step, metrics)` call feeds the chosen outputs: the terminal, metrics.jsonl, TensorBoard, metrics.csv
+and Weights & Biases (config `logger.outputs`).
 
 Scalars (numbers, 0-d arrays and tensors) go everywhere; videos ([T, H, W, C]
 uint8 or float in [0, 1]) go to TensorBoard as animated GIFs and to
@@ -8,16 +9,18 @@ uint8 or float in [0, 1]) go to TensorBoard as animated GIFs and to
 and values (non-finite values as null). Each record is appended whole or not at
 all; `Logger.resume(step)` drops the records after a checkpoint's step and tells
 TensorBoard to hide its events after it, so a resumed run neither repeats nor
-skips steps.
+skips steps. `metrics.csv` has a column per metric (the file is rewritten when a new metric
+appears) and an empty cell where a record lacks one.
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import pathlib
 import sys
-import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -83,29 +86,24 @@ def write_mp4(path: str | pathlib.Path, frames: np.ndarray, fps: int = 20) -> No
 
 
 class TerminalOutput:
-    """A compact progress line per log call: env steps, steps/s, recent score."""
+    """A compact line per log call: env steps, env steps/s, updates, and the latest score and losses."""
+
+    SHOWN = {"fps": "env steps/s", "train/updates": "updates", "episode/score": "score",
+             "episode/length": "length", "train/model_loss_mean": "model loss"}
 
     def __init__(self, total_steps: int | None = None, stream=None):
         self.total = total_steps
         self.stream = stream or sys.stdout
-        self._last: tuple[float, int] | None = None
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
-        now = time.time()
-        rate = None
-        if self._last and step > self._last[1]:
-            rate = (step - self._last[1]) / max(now - self._last[0], 1e-9)
-        self._last = (now, step)
         parts = [f"step {step:,}" + (f"/{self.total:,}" if self.total else "")]
-        if rate is not None:
-            parts.append(f"{rate:,.0f} steps/s")
-        for key in ("episode/score", "episode/length", "train/model_loss", "fps"):
+        for key, name in self.SHOWN.items():
             if key in scalars and math.isfinite(scalars[key]):
-                parts.append(f"{key.split('/')[-1]} {scalars[key]:.4g}")
-        extra = len(scalars) - sum(1 for k in ("episode/score", "episode/length",
-                                                "train/model_loss", "fps") if k in scalars)
+                value = scalars[key]
+                parts.append(f"{name} {value:,.0f}" if key == "train/updates" else f"{name} {value:.4g}")
+        extra = len(scalars) - sum(1 for k in self.SHOWN if k in scalars)
         if extra > 0:
-            parts.append(f"(+{extra} metrics)")
+            parts.append(f"(+{extra} metrics in metrics.jsonl)")
         print(" | ".join(parts), file=self.stream, flush=True)
 
 
@@ -139,6 +137,84 @@ class JSONLOutput:
         if dropped or (text and not text.endswith("\n")):  # never append onto a cut line
             atomic_write_bytes(self.path, "".join(line + "\n" for line in kept).encode())
         return dropped
+
+
+class CSVOutput:
+    """`metrics.csv`: a `step` column and one column per metric, in order of first appearance."""
+
+    def __init__(self, logdir: pathlib.Path):
+        self.path = logdir / "metrics.csv"
+        self.columns: list[str] = []
+        if self.path.exists():
+            with open(self.path, newline="") as file:
+                self.columns = next(csv.reader(file), ["step"])[1:]
+
+    def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
+        new = [key for key in scalars if key not in self.columns]
+        row = {"step": int(step), **{k: (v if math.isfinite(v) else "") for k, v in scalars.items()}}
+        if new or not self.path.exists():  # a new column: write the file again with the wider header
+            rows = self.rows()
+            self.columns += new
+            atomic_write_bytes(self.path, self._text(rows + [row], header=True))
+        else:
+            append_bytes(self.path, self._text([row], header=False))
+
+    def rows(self) -> list[dict]:
+        if not self.path.exists():
+            return []
+        with open(self.path, newline="") as file:
+            return list(csv.DictReader(file))
+
+    def truncate_after(self, step: int) -> None:
+        """Drops the rows with step > `step` (after resuming from a checkpoint)."""
+        rows = self.rows()
+        kept = [row for row in rows if row.get("step", "").isdigit() and int(row["step"]) <= step]
+        if len(kept) != len(rows):
+            atomic_write_bytes(self.path, self._text(kept, header=True))
+
+    def _text(self, rows: list[dict], header: bool) -> bytes:
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, ["step", *self.columns], restval="", extrasaction="ignore")
+        if header:
+            writer.writeheader()
+        writer.writerows(rows)
+        return buffer.getvalue().encode()
+
+
+class WandbOutput:
+    """Scalars, images and videos to Weights & Biases (`pip install 'director-rl[wandb]'`).
+
+    The run id is kept in `logdir/wandb_id`, so a resumed training run continues the same W&B run.
+    """
+
+    def __init__(self, logdir: pathlib.Path, project: str, config: Mapping[str, Any] | None = None):
+        try:
+            import wandb
+        except ImportError:
+            from director.config import ConfigError
+            raise ConfigError("logger.outputs: the wandb output needs the wandb package; "
+                              "pip install 'director-rl[wandb]'") from None
+        self.wandb = wandb
+        id_file = logdir / "wandb_id"
+        run_id = id_file.read_text().strip() if id_file.exists() else wandb.util.generate_id()
+        atomic_write_bytes(id_file, run_id.encode())
+        self.run = wandb.init(project=project, dir=str(logdir), name=logdir.name, id=run_id, resume="allow",
+                              config=dict(config or {}))
+
+    def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
+        self.run.log({k: v for k, v in scalars.items() if math.isfinite(v)}, step=int(step))
+
+    def image(self, step: int, name: str, image: np.ndarray) -> None:
+        self.run.log({name: self.wandb.Image(to_uint8(image))}, step=int(step))
+
+    def video(self, step: int, name: str, path: pathlib.Path, fps: int) -> None:
+        self.run.log({name: self.wandb.Video(str(path), fps=fps, format="mp4")}, step=int(step))
+
+    def close(self) -> None:
+        self.run.finish()
+
+
+OUTPUTS = ("terminal", "jsonl", "tensorboard", "csv", "wandb")
 
 
 class TensorBoardOutput:
@@ -176,15 +252,28 @@ class TensorBoardOutput:
 
 
 class Logger:
-    """Routes metrics to the terminal, metrics.jsonl, TensorBoard and video files."""
+    """Routes metrics to the chosen `outputs` (OUTPUTS) and video and image files.
+
+    metrics.jsonl is always written: resuming and `director viz` read it.
+    """
 
     def __init__(self, logdir: str | pathlib.Path, total_steps: int | None = None,
-                 terminal: bool = True, tensorboard: bool = True, videos: bool = True, fps: int = 20):
+                 terminal: bool = True, tensorboard: bool = True, videos: bool = True, fps: int = 20,
+                 outputs: tuple[str, ...] | None = None, wandb_project: str = "director",
+                 config: Mapping[str, Any] | None = None):
         self.logdir = pathlib.Path(logdir)
         check_writable(self.logdir)  # fail before any work with a message naming the folder
+        if outputs is None:
+            outputs = ("jsonl",) + ("terminal",) * terminal + ("tensorboard",) * tensorboard
+        unknown = sorted(set(outputs) - set(OUTPUTS))
+        if unknown:
+            from director.config import ConfigError
+            raise ConfigError(f"logger.outputs: unknown output {', '.join(unknown)}; known: {', '.join(OUTPUTS)}")
         self.jsonl = JSONLOutput(self.logdir)
-        self.terminal = TerminalOutput(total_steps) if terminal else None
-        self.tensorboard = TensorBoardOutput(self.logdir) if tensorboard else None
+        self.terminal = TerminalOutput(total_steps) if "terminal" in outputs else None
+        self.tensorboard = TensorBoardOutput(self.logdir) if "tensorboard" in outputs else None
+        self.csv = CSVOutput(self.logdir) if "csv" in outputs else None
+        self.wandb = WandbOutput(self.logdir, wandb_project, config) if "wandb" in outputs else None
         self.videos = videos
         self.fps = fps
 
@@ -201,13 +290,13 @@ class Logger:
             elif array.ndim == 3:
                 if self.tensorboard:
                     self.tensorboard.image(step, key, array)
+                if self.wandb:
+                    self.wandb.image(step, key, array)
                 if self.videos:  # images also land as PNG files for quick viewing
                     self.write_png(f"images/{key.replace('/', '_')}_{step:012d}.png", array)
-        self.jsonl(step, scalars)
-        if self.tensorboard:
-            self.tensorboard(step, scalars)
-        if self.terminal:
-            self.terminal(step, scalars)
+        for output in (self.jsonl, self.tensorboard, self.csv, self.wandb, self.terminal):
+            if output:
+                output(step, scalars)
 
     def resume(self, step: int) -> int:
         """Continues a run from a checkpoint at `step`: drops later metric records; returns how many.
@@ -216,6 +305,8 @@ class Logger:
         (not needed for a fresh run: step 0 and no records).
         """
         dropped = self.jsonl.truncate_after(step)
+        if self.csv:
+            self.csv.truncate_after(step)
         if self.tensorboard and (step > 0 or dropped):
             self.tensorboard.close()
             self.tensorboard = TensorBoardOutput(self.logdir, purge_step=step + 1)
@@ -224,9 +315,11 @@ class Logger:
     def video(self, step: int, name: str, frames: np.ndarray) -> None:
         if self.tensorboard:
             self.tensorboard.video(step, name, frames, self.fps)
-        if self.videos:
-            safe = name.replace("/", "_")
-            write_mp4(self.logdir / "videos" / f"{safe}_{step:012d}.mp4", frames, self.fps)
+        if self.videos or self.wandb:
+            path = self.logdir / "videos" / f"{name.replace('/', '_')}_{step:012d}.mp4"
+            write_mp4(path, frames, self.fps)
+            if self.wandb:
+                self.wandb.video(step, name, path, self.fps)
 
     def write_png(self, name: str, image: np.ndarray) -> pathlib.Path:
         path = self.logdir / name
@@ -240,6 +333,8 @@ class Logger:
     def close(self) -> None:
         if self.tensorboard:
             self.tensorboard.close()
+        if self.wandb:
+            self.wandb.close()
 
 
 def read_metrics(path: str | pathlib.Path) -> list[dict]:

@@ -102,8 +102,9 @@ def settings(config) -> Settings:
     t = config.train
     return Settings(steps=t.steps, train_every=t.train_every, train_steps=t.train_steps, train_fill=t.train_fill,
                     eval_fill=t.eval_fill, pretrain=t.pretrain, log_every=t.log_every, save_every=t.save_every,
-                    video_every=t.video_every, report_every=t.report_every, batch_size=config.batch_size,
-                    max_nonfinite=t.max_nonfinite, log_keys_video=tuple(t.log_keys_video))
+                    log_seconds=t.log_seconds, save_seconds=t.save_seconds, video_every=t.video_every,
+                    report_every=t.report_every, batch_size=config.batch_size, max_nonfinite=t.max_nonfinite,
+                    log_keys_video=tuple(t.log_keys_video), progress=config.logger.progress)
 
 
 def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, device: torch.device) -> Trainer:
@@ -133,7 +134,8 @@ def train(config) -> None:
     logdir = pathlib.Path(config.logdir)
     try:
         device = setup_torch(config)
-        logger = Logger(logdir, total_steps=config.train.steps)
+        logger = Logger(logdir, total_steps=config.train.steps, outputs=tuple(config.logger.outputs),
+                        wandb_project=config.logger.wandb_project, config=config.to_dict())
         try:
             removed = ckpt.remove_partial_writes(logdir)
             if removed:

@@ -1,4 +1,5 @@
-"""When the training loop acts: its settings, periodic triggers (`Every`) and stop requests (`StopSignals`)."""
+"""When the training loop acts: its settings, periodic triggers (`Every` on the step clock, `Timer` on the wall
+clock) and stop requests (`StopSignals`)."""
 
 from __future__ import annotations
 
@@ -23,11 +24,14 @@ class Settings:
     pretrain: int = 1
     log_every: int = 10000
     save_every: int = 30000
+    log_seconds: float = 0.0   # also log after this many seconds; 0: only on the step clock
+    save_seconds: float = 0.0  # also save after this many seconds; 0: only on the step clock
     video_every: int = 30000
     report_every: int = 0  # 0: with every log (the reference)
     batch_size: int = 16
     max_nonfinite: int = 10
     log_keys_video: tuple[str, ...] = ("image",)
+    progress: bool = False  # a live progress bar on stderr (when it is a terminal)
 
 
 class Every:
@@ -47,6 +51,23 @@ class Every:
             self.last += self.every * ((step - self.last) // self.every)
             return True
         return False
+
+
+class Timer:
+    """Fires once `seconds` passed since it started or last fired (or was `restart`ed); never when seconds <= 0."""
+
+    def __init__(self, seconds: float, clock: Callable[[], float] = time.monotonic):
+        self.seconds, self.clock = seconds, clock
+        self.start = clock()
+
+    def restart(self) -> None:
+        self.start = self.clock()
+
+    def __call__(self) -> bool:
+        if self.seconds <= 0 or self.clock() - self.start < self.seconds:
+            return False
+        self.restart()
+        return True
 
 
 class Clocks:

@@ -22,12 +22,13 @@ import torch
 
 from director import checkpoint as ckpt
 from director.agent import Agent
-from director.logger import Logger
+from director.logger import Logger, to_scalar
 from director.replay import Replay
-from director.run.control import Clocks, Rate, Settings, StopSignals
+from director.run.control import Clocks, Rate, Settings, StopSignals, Timer
 from director.run.driver import Driver
 from director.run.episodes import EpisodeLengths, EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
+from director.run.progress import ProgressBar
 from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep, resume
 
 
@@ -54,13 +55,15 @@ class Trainer:
         self.step, self.logged_step = 0, -1  # env steps (summed over envs), the step of the last log line
         self.clocks = Clocks(train=s.train_every, log=s.log_every, save=s.save_every, video=s.video_every,
                              report=s.report_every or s.log_every)
+        self.log_timer, self.save_timer = Timer(s.log_seconds), Timer(s.save_seconds)  # besides the step clocks
+        self.progress = ProgressBar(s.steps, enabled=False)
         self.videos = VideoRecorder(s.log_keys_video)
         self.pending = PendingMetrics()
         self.phase: Phase | None = None
         self._rate = Rate()
         self._record = [self._count, replay.add, self._add_episode]  # per transition while the replay fills
         self._lengths = EpisodeLengths(replay.chunk, task)  # the prefills stop early when episodes are too short
-        self._periodic = [self._video_if_due, self._log_if_due]
+        self._periodic = [self._video_if_due, self._log_if_due, self._show_progress]
         driver.on_step(lambda transition, worker: [f(transition, worker) for f in self.phase.on_transition])
         self.state = RunState()
         self.state.add(step=Attribute(self, "step"), updates=Attribute(self.learner, "updates"), every=self.clocks,
@@ -78,10 +81,14 @@ class Trainer:
         with StopSignals() as self._stop:
             resumed = self.restore()
             print(f"[train] replay holds {self.replay.episodes} episodes, {self.replay.steps:,} steps")
-            self._eval_prefill()
-            if not resumed or self.replay.episodes == 0:
-                self._prefill()
-            self._train()
+            self.progress = ProgressBar(self.settings.steps, self.step, self.settings.progress)
+            try:
+                self._eval_prefill()
+                if not resumed or self.replay.episodes == 0:
+                    self._prefill()
+                self._train()
+            finally:
+                self.progress.close()
             if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
                 self._log(report=True)
             self.save()
@@ -126,6 +133,7 @@ class Trainer:
 
     def _run(self, phase: Phase) -> None:
         self.phase = phase
+        self.progress.phase(phase.name)
 
         def act(obs, state):
             outputs, state = phase.agent.policy(obs, state, "train", video=self.videos.recording(obs))
@@ -144,7 +152,9 @@ class Trainer:
         self.step += 1
 
     def _add_episode(self, transition: dict, worker: int) -> None:
-        self.pending.add(self.episodes.add(transition, worker) or {})
+        metrics = self.episodes.add(transition, worker) or {}
+        self.pending.add(metrics)
+        self.progress.note(metrics)
 
     def _update_if_due(self, transition: dict, worker: int) -> None:
         if self.clocks["train"](self.step):
@@ -152,7 +162,10 @@ class Trainer:
                 self._update()
 
     def _update(self) -> None:
-        self.pending.add(self.learner.update(), "train/")
+        metrics = {f"train/{k}": v for k, v in self.learner.update().items()}
+        self.pending.add(metrics)
+        self.progress.note({"train/updates": self.learner.updates,
+                            "train/model_loss_mean": to_scalar(metrics.get("train/model_loss_mean"))})
         name = self.learner.diverged()
         if name:
             path = self.save()
@@ -165,12 +178,17 @@ class Trainer:
             self.videos.wanted = True
 
     def _log_if_due(self) -> None:
-        if self.clocks["log"](self.step):
+        if self.clocks["log"](self.step) or self.log_timer():
+            self.log_timer.restart()
             self._log()
 
     def _save_if_due(self) -> None:
-        if self.clocks["save"](self.step):
+        if self.clocks["save"](self.step) or self.save_timer():
+            self.save_timer.restart()
             self.save()
+
+    def _show_progress(self) -> None:
+        self.progress.update(self.step)
 
     def _log(self, report: bool = False) -> None:
         """Logs the metrics since the last call; agent reports when due (or `report`)."""

@@ -1,0 +1,84 @@
+"""Which config and logdir a run gets, for `director train` and `director.train(...)` alike.
+
+Order: the defaults, the presets (`--configs`; without any, the presets that suit the device:
+`small` on a CPU, none on a GPU), the user's config files (`--config my.yaml`, applied like a
+preset), then the single overrides. On an existing logdir its saved `config.yaml` is the base
+instead of the defaults and every value this command line changes is printed.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import re
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from director import config as cfg
+
+CPU_PRESETS = ("small",)  # without --configs on a CPU: sized for a few cores
+GPU_PRESETS = ()          # without --configs on a GPU: the paper's sizes
+
+
+def device_presets(device: str) -> tuple[str, ...]:
+    """The presets used when none are named: `small` unless the run gets a CUDA device."""
+    if device == "auto":
+        import torch
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return GPU_PRESETS if device.startswith("cuda") else CPU_PRESETS
+
+
+def safe_name(text: str) -> str:
+    """A file-system-safe folder name: runs of characters other than letters, digits, `.`, `_`, `-` become `_`."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "run"
+
+
+def default_logdir(config: cfg.Config) -> pathlib.Path:
+    return pathlib.Path("logdir") / safe_name(f"{config.agent}_{config.task}")
+
+
+def config_files(paths: Iterable[str | pathlib.Path]) -> list[tuple[str, dict]]:
+    """(source name, mapping) of each user config file, read like a preset block."""
+    return [(f"config file {path}", cfg.load_yaml(path)) for path in paths]
+
+
+def resolve_run(names: Iterable[str] = (), overrides: Mapping[str, Any] | None = None,
+                files: Iterable[str | pathlib.Path] = (), quiet: bool = False) -> tuple[cfg.Config, pathlib.Path]:
+    """The config of a run and its logdir; an existing logdir's saved config wins.
+
+    On an existing logdir the saved config is the base; presets, config files and overrides
+    given now are applied on top and each change is reported.
+    """
+    named, overrides = list(names), dict(overrides or {})
+    names = named
+    user = config_files(files)
+    if not names:
+        probe = cfg.defaults()
+        for source, block in user:
+            probe = probe.update(block, source=source)
+        names = list(device_presets(str(probe.update(overrides).device)))
+        if not quiet:
+            print(f"[config] presets: {', '.join(names) or 'none (the paper sizes)'} "
+                  f"(no --configs given; {'small' if names else 'full'} sizes suit this device)")
+    requested = cfg.build(names)
+    for source, block in user:
+        requested = requested.update(block, source=source)
+    requested = requested.update(overrides)
+    logdir = pathlib.Path(requested.logdir or default_logdir(requested))
+    saved_path = logdir / "config.yaml"
+    if saved_path.exists():
+        saved = cfg.Config.load(saved_path)
+        config = saved
+        blocks = cfg.presets()
+        for name in named:  # presets named now; the device's own were applied when the run began
+            config = config.update(blocks[name], source=f"preset '{name}'")
+        for source, block in user:
+            config = config.update(block, source=source)
+        config = config.update(overrides).update({"logdir": str(logdir)})
+        if not quiet:
+            print(f"[config] continuing the run in {logdir} with its saved config")
+            for key, (old, new) in saved.diff(config).items():
+                print(f"[config] {key}: {old!r} -> {new!r} (changed by this command line)")
+    else:
+        config = requested.update({"logdir": str(logdir)})
+    cfg.check_values(config)
+    return config, logdir
