@@ -164,3 +164,11 @@ register(Suite(
     factory="director.envs.gym_env:make",
     tasks=("gym:CartPole-v1",),
 ))
+
+# Envs of the Python API's `env_fn` (director.train(env_fn=...)); the name alone cannot build them.
+register(Suite(
+    name="custom",
+    pattern=r"custom:.+",
+    factory="director.envs.gym_env:make_custom",
+    tasks=(),
+))

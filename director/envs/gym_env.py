@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -57,6 +59,20 @@ def adapt(env: gym.Env, size=(64, 64), repeat: int = 1) -> gym.Env:
 
 def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None) -> gym.Env:
     """`gym:<id>` for an id in Gymnasium's registry (ALE ids work when ale-py is installed)."""
+    return SeedFirstReset(adapt(make_raw(task), size, repeat), seed)
+
+
+def make_custom(task: str, env_fn: Callable[[], gym.Env] | None = None, size=(64, 64), repeat: int = 1,
+                seed: int | None = None) -> gym.Env:
+    """`custom:<name>`: the env that the Python API's `env_fn` returns, adapted like a `gym:` env."""
+    if env_fn is None:
+        raise EnvError(f"task '{task}' is built by the env_fn it was trained with; pass it again "
+                       f"(director.load(logdir, env_fn=...) or director.train(env_fn=...))")
+    return SeedFirstReset(adapt(env_fn(), size, repeat), seed)
+
+
+def make_raw(task: str) -> gym.Env:
+    """The Gymnasium env of `gym:<id>` as `gym.make` returns it, before `adapt`."""
     env_id = task[len("gym:"):]
     if env_id.startswith("ALE/"):
         try:
@@ -73,7 +89,42 @@ def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None) -> 
     except ModuleNotFoundError:
         raise EnvError(f"cannot make Gymnasium env '{env_id}': no module '{env_id.split(':')[0]}' in the working "
                        f"directory {os.getcwd()} or on the Python path") from None
-    return SeedFirstReset(adapt(env, size, repeat), seed)
+    return env
+
+
+class SpacesOnly(gym.Env):
+    """An env that only has spaces: `adapt` wraps it to convert single observations and actions."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space):
+        self.observation_space, self.action_space = observation_space, action_space
+
+
+class Adapter:
+    """What `adapt` does to one observation and one action, for acting on a user's own env.
+
+    `observation(raw)` is the raw env's observation in the registry's layout; `action(a)` turns an
+    action of the adapted space (an index, or a vector in [-1, 1]) into one the raw env takes.
+    """
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space, size=(64, 64)):
+        env = adapt(SpacesOnly(observation_space, action_space), size)
+        self.observation_space, self.action_space = env.observation_space, env.action_space
+        self.wrappers = []  # outermost first
+        while isinstance(env, gym.Wrapper):
+            self.wrappers.append(env)
+            env = env.env
+
+    def observation(self, raw: Any) -> dict[str, np.ndarray]:
+        for wrapper in reversed(self.wrappers):
+            if isinstance(wrapper, gym.ObservationWrapper):
+                raw = wrapper.observation(raw)
+        return raw
+
+    def action(self, action: Any) -> Any:
+        for wrapper in self.wrappers:
+            if isinstance(wrapper, gym.ActionWrapper):
+                action = wrapper.action(action)
+        return action
 
 
 def importable_working_directory() -> None:

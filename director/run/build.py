@@ -67,8 +67,10 @@ def env_options(config) -> dict[str, Any]:
             if key not in DRIVER_OPTIONS and (key in takes or value != defaults[key])}
 
 
-def make_driver(config, amount: int | None = None) -> Driver:
-    make = functools.partial(make_env, config.task, **env_options(config))
+def make_driver(config, amount: int | None = None, env_fn=None) -> Driver:
+    """The envs of `config.task`; `env_fn` builds those of a `custom:` task (the Python API)."""
+    options = env_options(config) | ({"env_fn": env_fn} if env_fn is not None else {})
+    make = functools.partial(make_env, config.task, **options)
     return Driver([make] * (amount or config.env.amount), parallel=config.env.parallel == "process",
                   restart=config.env.restart, timeout=config.env.timeout, seed=config.seed)
 
@@ -125,7 +127,7 @@ def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, 
                    eval_replay=eval_replay, device=device, config=config.to_dict(), task=config.task)
 
 
-def train(config) -> None:
+def train(config, env_fn=None) -> None:
     """Trains (or resumes) the run in `config.logdir`.
 
     Raises RunFailed (message, exit status 1, no traceback) when training diverged,
@@ -140,7 +142,7 @@ def train(config) -> None:
             removed = ckpt.remove_partial_writes(logdir)
             if removed:
                 print(f"[train] removed {len(removed)} partial file(s) that an interrupted write left behind")
-            driver = make_driver(config)
+            driver = make_driver(config, env_fn=env_fn)
             try:
                 build_trainer(config, logdir, logger, driver, device).run()
             finally:

@@ -97,9 +97,9 @@ def load_run(logdir: pathlib.Path, checkpoint: pathlib.Path | None, device: torc
     return config, state, checkpoint
 
 
-def build_agent(config: cfg.Config, state: dict[str, Any], amount: int, device: torch.device):
+def build_agent(config: cfg.Config, state: dict[str, Any], amount: int, device: torch.device, env_fn=None):
     """(agent with the checkpoint's weights, driver of `amount` in-process envs) for `config`."""
-    driver = make_driver(config.update({"env.parallel": "none"}), amount=amount)
+    driver = make_driver(config.update({"env.parallel": "none"}), amount=amount, env_fn=env_fn)
     try:
         agent = make_agent(config, driver.obs_space, driver.act_space, device)
         ckpt.load_into(agent, state["agent"], "agent")
@@ -109,13 +109,21 @@ def build_agent(config: cfg.Config, state: dict[str, Any], amount: int, device: 
     return agent, driver
 
 
-def run_episodes(agent, driver, episodes: int, video_key: str | None) -> list[dict[str, Any]]:
-    """Runs `episodes` episodes with mode actions; returns them in order of completion."""
+def run_episodes(agent, driver, episodes: int, video_key: str | None, report=None) -> list[dict[str, Any]]:
+    """Runs `episodes` episodes with mode actions; returns them in order of completion.
+
+    `report(text)`, when given, gets a line per finished episode.
+    """
     collector = EpisodeCollector(split_quota(episodes, len(driver)), video_key)
 
     def act(obs, state):
         outputs, state = agent.policy(obs, state, "eval", video=video_key is not None)
+        done = len(collector.episodes)
         collector.add(obs, outputs)
+        for index, episode in enumerate(collector.episodes[done:], done + 1):
+            if report is not None:
+                report(f"[eval] episode {index}/{episodes}: return {episode['return']:.4g}, "
+                       f"length {episode['length']}")
         return outputs["action"], state
 
     driver.reset()
@@ -166,7 +174,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         key = keys[0] if args.video and keys else None
         if args.video and key is None:
             print(f"[eval] the env has none of the video keys {config.train.log_keys_video}; no video")
-        episodes = run_episodes(agent, driver, args.episodes, key)
+        print(f"[eval] {args.episodes} episodes of {config.task} with {path.name} (step {step:,})", flush=True)
+        episodes = run_episodes(agent, driver, args.episodes, key, report=lambda text: print(text, flush=True))
     finally:
         driver.close()
     returns = [e["return"] for e in episodes]

@@ -1,0 +1,163 @@
+"""The Python API: train from a script or notebook, load a trained agent, act with it and evaluate it.
+
+    import director
+    logdir = director.train("pinpad_three", steps=20000)        # the same files as `director train`
+    agent = director.load(logdir)
+    action, state = agent.act(obs)                              # obs: what the env's reset/step returned
+    action, state = agent.act(obs, state)
+    summary = agent.evaluate(episodes=10)
+
+docs/api.md describes every argument; docs/custom_envs.md shows `env_fn`.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import pickle
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from director import config as cfg
+
+
+def train(task: str | None = None, *, steps: int | None = None, agent: str | None = None,
+          configs: Iterable[str] | None = None, config: str | pathlib.Path | Mapping | None = None,
+          overrides: Mapping[str, Any] | None = None, logdir: str | pathlib.Path | None = None,
+          env_fn: Callable[[], gym.Env] | None = None) -> pathlib.Path:
+    """Trains an agent (or continues the run in an existing `logdir`) and returns its logdir.
+
+    Args:
+      task: a task name as for `director train --task` (`pinpad_three`, `gym:CartPole-v1`, ...).
+      steps: the budget in env steps (`train.steps`).
+      agent: `director`, `dreamer` or `random`.
+      configs: presets applied in order; None: the presets that suit the device (`small` on a CPU).
+      config: a YAML file, or a mapping, of config values applied after the presets.
+      overrides: {dotted key or regex: value}, applied last (`{"rssm.deter": 512}`).
+      logdir: the run's folder; None: `logdir/<agent>_<task>`.
+      env_fn: a function without arguments that returns a Gymnasium env, used instead of `task`'s
+        registry; its observations and actions are adapted like those of `gym:` tasks. It runs in
+        env worker processes when it can be pickled (a module-level function), else in this process.
+
+    Writes what `director train` writes: config.yaml, checkpoints, metrics.jsonl, TensorBoard events.
+    """
+    from director.run import build, resolve
+    values: dict[str, Any] = dict(overrides or {})
+    values.update({key: value for key, value in
+                   (("task", task), ("train.steps", steps), ("agent", agent), ("logdir", logdir)) if value is not None})
+    if "logdir" in values:
+        values["logdir"] = str(values["logdir"])
+    if env_fn is not None:
+        values.setdefault("task", f"custom:{resolve.safe_name(getattr(env_fn, '__name__', 'env'))}")
+        if not _picklable(env_fn):
+            values["env.parallel"] = "none"
+    files = [] if config is None else [config]
+    run_config, run_logdir = resolve.resolve_run(configs or (), values, files)
+    run_config.save(run_logdir / "config.yaml")
+    print(f"[train] agent {run_config.agent}, task {run_config.task}, logdir {run_logdir}")
+    build.train(run_config, env_fn=env_fn)
+    return run_logdir
+
+
+def load(logdir: str | pathlib.Path, checkpoint: str | pathlib.Path | None = None, device: str = "auto",
+         env_fn: Callable[[], gym.Env] | None = None) -> TrainedAgent:
+    """The agent of a run, with the weights of its newest checkpoint (or `checkpoint`), on `device`.
+
+    `env_fn` is needed for a run trained with one: it tells the agent the env's raw spaces.
+    """
+    from director.run.build import resolve_device
+    from director.run.evaluate import load_run
+    torch_device = resolve_device(device)
+    run_config, state, path = load_run(pathlib.Path(logdir), pathlib.Path(checkpoint) if checkpoint else None,
+                                       torch_device)
+    run_config = run_config.update({"device": str(torch_device)}, source="director.load")
+    return TrainedAgent(run_config, state, path, torch_device, env_fn)
+
+
+class TrainedAgent:
+    """A trained agent that acts on the observations of its env, one env at a time.
+
+    Attributes: `config` (the run's config), `step` (the env step of the checkpoint), `checkpoint`
+    (its path), `observation_space` and `action_space` of the env as the agent sees it, and
+    `agent`, the Director, Dreamer or random agent itself.
+    """
+
+    def __init__(self, config: cfg.Config, state: dict[str, Any], checkpoint: pathlib.Path, device,
+                 env_fn: Callable[[], gym.Env] | None = None):
+        from director import checkpoint as ckpt
+        from director.run.build import make_agent
+        from director.spaces import ActionSpace
+        self.config, self.checkpoint, self.env_fn = config, checkpoint, env_fn
+        self.step = int(state.get("step", 0))
+        self.observation_space, action_space, self._observation, self._action = _conversions(config, env_fn)
+        self.action_space = ActionSpace(action_space)
+        self.agent = make_agent(config, self.observation_space, self.action_space, device)
+        ckpt.load_into(self.agent, state["agent"], "agent")
+
+    def act(self, obs: Any, state: Any = None, reward: float = 0.0, deterministic: bool = True) -> tuple[Any, Any]:
+        """(action for the env, the agent's next state) for one observation of the env.
+
+        Pass `state=None` at the first step of every episode and the returned state afterwards;
+        `reward` is the reward that came with `obs` (the default presets do not read it).
+        `deterministic` takes the policy's mode (as `director eval`); False samples (as in training).
+        """
+        observation = self._observation(obs)
+        batch = {key: np.asarray(value)[None] for key, value in observation.items()}
+        batch.update(reward=np.asarray([reward], np.float32), is_first=np.asarray([state is None]),
+                     is_last=np.zeros(1, bool), is_terminal=np.zeros(1, bool))
+        outputs, state = self.agent.policy(batch, state, "eval" if deterministic else "train")
+        return self._action(self.action_space.to_env(outputs["action"][0])), state
+
+    def evaluate(self, episodes: int = 10, seed: int | None = None) -> dict[str, Any]:
+        """Runs `episodes` episodes in fresh envs with mode actions; {returns, lengths, mean, std}."""
+        import torch
+
+        from director.run.build import make_driver
+        from director.run.evaluate import run_episodes, split_quota
+        seed = self.config.seed + 1 if seed is None else seed
+        torch.manual_seed(seed)
+        config = self.config.update({"env.parallel": "none", "seed": seed}, source="evaluate")
+        driver = make_driver(config, amount=len([q for q in split_quota(episodes, config.env.amount) if q]),
+                             env_fn=self.env_fn)
+        try:
+            played = run_episodes(self.agent, driver, episodes, None)
+        finally:
+            driver.close()
+        returns = [episode["return"] for episode in played]
+        return {"returns": returns, "lengths": [episode["length"] for episode in played],
+                "mean": float(np.mean(returns)), "std": float(np.std(returns))}
+
+
+def _conversions(config: cfg.Config, env_fn):
+    """(observation space, action space, observation(raw) -> agent's, action(agent's) -> env's) of a run's env.
+
+    `gym:` and `custom:` tasks take the observations and actions of the user's own Gymnasium env;
+    the other suites those of `director.envs.make_env(task)`.
+    """
+    from director.envs import gym_env, make_env
+    from director.run.build import env_options
+    if config.task.startswith(("gym:", "custom:")):
+        if config.task.startswith("gym:"):
+            raw = gym_env.make_raw(config.task)
+        elif env_fn is None:
+            raise gym_env.EnvError(f"task '{config.task}' was trained with an env_fn; pass it again: "
+                                   f"director.load(logdir, env_fn=...)")
+        else:
+            raw = env_fn()
+        adapter = gym_env.Adapter(raw.observation_space, raw.action_space, tuple(config.env.size))
+        raw.close()
+        return adapter.observation_space, adapter.action_space, adapter.observation, adapter.action
+    env = make_env(config.task, **env_options(config))
+    spaces = env.observation_space, env.action_space
+    env.close()
+    return (*spaces, lambda obs: obs, lambda action: action)
+
+
+def _picklable(function) -> bool:
+    try:
+        pickle.dumps(function)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        return False
+    return True
