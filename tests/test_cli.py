@@ -1,4 +1,5 @@
 from director import cli
+from director import config as cfg
 from director.envs import SUITES
 
 
@@ -42,3 +43,36 @@ def test_a_value_the_agent_cannot_be_built_from_fails_cleanly_before_training(tm
     assert cli.main(["train", *common, "--expl_rew", "disag", "--logdir", str(tmp_path / "b")]) == 2
     assert "expl_rew: only 'adver' is implemented" in capsys.readouterr().err
     assert not (tmp_path / "a" / "replay").exists() or not any((tmp_path / "a" / "replay").iterdir())
+
+
+def test_version_and_train_help(capsys):
+    from director import __version__
+    assert cli.main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"director {__version__}"
+    for flag in ("--help", "-h"):
+        assert cli.main(["train", flag]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("usage: director train")
+        for preset in cfg.presets():
+            if preset not in ("defaults", "ranges"):
+                line = next(row for row in out.splitlines() if row.strip().startswith(preset + " "))
+                assert len(line.split()) > 2  # the preset's one line
+        assert "--replay.chunk" in out and "(default: 64)" in out and "regex over dotted paths" in out
+        assert "director keys" in out and "docs/config_keys.md" in out
+
+
+def test_keys_lists_defaults_and_meanings(capsys):
+    assert cli.main(["keys", r"^replay\.chunk$"]) == 0
+    assert capsys.readouterr().out == ("replay.chunk = 64\n    length T of the sampled sequences; episodes shorter "
+                                       "than a chunk are not kept\n")
+
+
+def test_python_dash_m_director_is_the_command_line():
+    import subprocess
+    import sys
+    result = subprocess.run([sys.executable, "-m", "director", "--version"], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0 and result.stdout.startswith("director ")
+    result = subprocess.run([sys.executable, "-m", "director", "train", "--help"], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0 and "presets" in result.stdout

@@ -92,3 +92,62 @@ def test_discrete_actions_with_an_offset_start_at_zero():
 def test_unsupported_spaces_and_unknown_ids_fail_clearly(task, message):
     with pytest.raises(EnvError, match=message):
         make_env(task)
+
+
+CORRIDOR = '''
+import gymnasium as gym, numpy as np
+
+class Walk(gym.Env):
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, render_mode=None):
+        self.render_mode = render_mode
+        self.observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+        self.action_space = gym.spaces.Discrete(3, start=-1)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = float(self.np_random.uniform(-0.5, 0.5))
+        return self._obs(), {}
+
+    def _obs(self):
+        return np.asarray([self.x, 0.5, -0.5], np.float32)
+
+    def step(self, action):
+        self.x = float(np.clip(self.x + 0.1 * int(action), -1, 1))
+        return self._obs(), self.x, self.x >= 1, False, {}
+
+    def render(self):
+        return np.zeros((8, 8, 3), np.uint8)
+
+gym.register("Walk-v0", entry_point=Walk, max_episode_steps=40)
+'''
+
+
+def test_an_env_in_a_module_of_the_working_directory_builds_and_passes_check_env(tmp_path, monkeypatch):
+    # `director` is a console script: the working directory is not on sys.path unless the adapter puts it there.
+    import sys
+
+    from gymnasium.utils.env_checker import check_env
+    (tmp_path / "walkmod.py").write_text(CORRIDOR)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    env = make_env("gym:walkmod:Walk-v0")
+    assert set(env.observation_space) == {"vector"} and env.action_space == gym.spaces.Discrete(3)
+    obs, _ = env.reset(seed=1)
+    obs, reward, *_ = env.step(2)  # agent action 2 is the env's +1 (Discrete start -1)
+    assert reward == pytest.approx(obs["vector"][0]) and obs["vector"][0] > -0.4
+    # The full check, the re-creation from the spec included (every wrapper records its arguments).
+    with pytest.warns(UserWarning):  # about the unbounded vector space of the adapter, not an error
+        check_env(env)
+    with pytest.raises(EnvError, match="no module 'nomodule' in the working directory"):
+        make_env("gym:nomodule:Walk-v0")
+
+
+def test_the_adapter_converts_single_observations_and_actions_for_a_raw_env():
+    from director.envs.gym_env import Adapter
+    raw = TinyImageEnv()
+    adapter = Adapter(raw.observation_space, raw.action_space, size=(12, 16))
+    obs = adapter.observation(np.full((24, 32, 3), 7, np.uint8))
+    assert obs["image"].shape == (12, 16, 3) and (obs["image"] == 7).all()
+    np.testing.assert_allclose(adapter.action(np.asarray([-1.0, 1.0], np.float32)), [0.0, 10.0])

@@ -94,3 +94,24 @@ def test_side_by_side_repeats_a_grey_image_over_the_frame_channels():
     frame = np.zeros((2, 3, 3), np.uint8)
     out = side_by_side(frame, np.ones((2, 3, 1), np.float32))
     assert out.shape == (2, 6, 3) and (out[:, 3:] == 255).all() and (out[:, :3] == 0).all()
+
+
+def test_episode_lengths_stop_a_prefill_whose_episodes_are_mostly_shorter_than_the_chunk():
+    from director.config import ConfigError
+    from director.run.episodes import EpisodeLengths, ShortEpisodes
+
+    def play(lengths_check, lengths):
+        for worker, length in enumerate(lengths):
+            for t in range(length):
+                lengths_check.add({"is_first": t == 0, "is_last": t == length - 1}, worker % 2)
+            lengths_check.check()
+
+    check = EpisodeLengths(chunk=64, task="gym:CartPole-v1", sample=8)
+    play(check, [70, 80, 20, 90])
+    assert check.lengths == [70, 80, 20, 90]  # fewer than 8 episodes: no verdict yet
+    with pytest.raises(ShortEpisodes, match=r"5 of the first 8 episodes of gym:CartPole-v1 are shorter than replay"
+                                            r".chunk=64 steps \(median \d+\).*--replay.chunk 12 keeps at least 90%"):
+        play(check, [12, 15, 30, 40])
+    assert issubclass(ShortEpisodes, ConfigError)  # the CLI prints it as one line with exit status 2
+    fine = EpisodeLengths(chunk=16, task="t", sample=8)
+    play(fine, [12, 15, 30, 40, 70, 80, 20, 90])  # 2 of 8 shorter: no error

@@ -124,3 +124,18 @@ def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_
     assert "report/value" in logged[2] and "eval/value" in logged[2] and "report/value" not in logged[1]
     assert [r["train/updates"] for r in logged] == [0, 0, 3, 6, 6]
     assert trainer.step == 80 and trainer.logged_step == 80
+
+
+def test_cartpole_trains_with_auto_keys_after_a_clear_error_about_its_short_episodes(tmp_path, capsys):
+    # Vector observations need no preset (auto keys); CartPole's random episodes (~20 steps) are shorter than
+    # the default chunk, which stops the prefill at once with a chunk that works.
+    common = ["train", "--configs", "debug", "--task", "gym:CartPole-v1", "--steps", "300", "--device", "cpu",
+              "--env.amount", "1", "--train.train_fill", "150", "--train.eval_fill", "0"]
+    assert cli.main(common + ["--replay.chunk", "64", "--logdir", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    chunk = err.split("--replay.chunk ")[1].split()[0]
+    assert "shorter than replay.chunk=64" in err and int(chunk) < 64
+    assert cli.main(common + ["--replay.chunk", chunk, "--logdir", str(tmp_path / "b")]) == 0
+    records = _records(tmp_path / "b")
+    assert records[-1]["step"] == 300 and records[-1]["train/updates"] > 0
+    assert np.isfinite(records[-1]["train/model_loss_mean"])

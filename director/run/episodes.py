@@ -130,7 +130,7 @@ class EpisodeLengths:
 
     The replay keeps only episodes of at least `chunk` transitions. Once `sample` episodes have
     finished, `check()` raises ShortEpisodes when more than half of them were shorter, naming a chunk
-    that keeps 90% of them, instead of letting the prefill wait for the rare long episode.
+    that keeps at least 90% of them, instead of letting the prefill wait for the rare long episode.
     """
 
     def __init__(self, chunk: int, task: str, sample: int = 8):
@@ -150,8 +150,8 @@ class EpisodeLengths:
         short = int((lengths < self.chunk).sum())
         if 2 * short <= len(lengths):
             return
-        works = max(2, int(np.quantile(lengths, 0.1)))
+        works = max(2, int(np.sort(lengths)[len(lengths) // 10]))  # at most a tenth of the episodes are shorter
         raise ShortEpisodes(
             f"{short} of the first {len(lengths)} episodes of {self.task} are shorter than replay.chunk={self.chunk} "
             f"steps (median {int(np.median(lengths))}), and the replay keeps only episodes of at least a chunk; "
-            f"--replay.chunk {works} keeps 90% of them")
+            f"--replay.chunk {works} keeps at least 90% of them")

@@ -1,0 +1,84 @@
+"""The Python API (director/api.py): train -> load -> act on the env's own observations -> evaluate."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import director
+from director.envs import EnvError
+
+FAST = {"env.amount": 1, "train.train_fill": 150, "train.eval_fill": 0, "replay.chunk": 8}
+
+
+def test_train_writes_the_cli_files_and_load_acts_like_the_agents_policy(tmp_path):
+    logdir = director.train("gym:CartPole-v1", steps=250, configs=["debug"], overrides=FAST,
+                            logdir=tmp_path / "run", agent="dreamer")
+    assert logdir == tmp_path / "run"
+    for name in ("config.yaml", "metrics.jsonl"):
+        assert (logdir / name).exists()
+    assert sorted(p.name for p in (logdir / "checkpoints").iterdir())[-1] == "ckpt_000000000250.pt"
+    records = [json.loads(line) for line in (logdir / "metrics.jsonl").read_text().splitlines()]
+    assert records[-1]["step"] == 250 and records[-1]["train/updates"] > 0
+
+    agent = director.load(logdir)
+    assert agent.step == 250 and agent.config.agent == "dreamer" and agent.config.replay.chunk == 8
+    env = gym.make("CartPole-v1")
+    obs, _ = env.reset(seed=0)
+    action, state = agent.act(obs)  # a raw CartPole observation: float64 [4]
+    assert env.action_space.contains(action)
+    # The same as the agent's own policy on the adapted batch (mode actions, a fresh episode).
+    batch = {"vector": obs.astype(np.float32)[None], "reward": np.zeros(1, np.float32),
+             "is_first": np.ones(1, bool), "is_last": np.zeros(1, bool), "is_terminal": np.zeros(1, bool)}
+    outputs, _ = agent.agent.policy(batch, None, "eval")
+    assert action == int(np.argmax(outputs["action"][0]))
+    total, done = 0.0, False
+    while not done:  # a whole episode through act with the carried state
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total, done = total + reward, terminated or truncated
+        action, state = agent.act(obs, state, reward=reward)
+    assert total >= 1
+    summary = agent.evaluate(episodes=2)
+    assert len(summary["returns"]) == 2 and summary["mean"] == pytest.approx(np.mean(summary["returns"]))
+    assert all(length >= 1 for length in summary["lengths"])
+
+
+class Shuttle(gym.Env):
+    """A Box action in [0, 4]: the reward is the action's first coordinate; episodes of 12 steps."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)
+        self.action_space = gym.spaces.Box(0.0, 4.0, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros((16, 16, 3), np.uint8), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full((16, 16, 3), self.t, np.uint8), float(action[0]), False, self.t >= 12, {}
+
+
+def test_an_env_fn_trains_in_process_when_it_cannot_be_pickled_and_load_needs_it_again(tmp_path):
+    make = lambda: Shuttle()  # noqa: E731 - a lambda cannot be pickled for worker processes
+    logdir = director.train(env_fn=make, steps=200, configs=["debug"], logdir=tmp_path / "run",
+                            overrides={**FAST, "env.size": [16, 16], "env.parallel": "process",
+                                       "encoder.cnn_kernels": [4, 4], "decoder.cnn_kernels": [6, 6]})
+    agent = director.load(logdir, env_fn=make)
+    torch.manual_seed(0)  # the manager samples its goals also in eval mode
+    assert agent.config.task == "custom:lambda" and agent.config.env.parallel == "none"
+    assert set(agent.observation_space) == {"image"}
+    image = np.zeros((16, 16, 3), np.uint8)
+    action, state = agent.act(image)
+    batch = {"image": image[None], "reward": np.zeros(1, np.float32), "is_first": np.ones(1, bool),
+             "is_last": np.zeros(1, bool), "is_terminal": np.zeros(1, bool)}
+    torch.manual_seed(0)
+    outputs, _ = agent.agent.policy(batch, None, "eval")
+    # The agent's [-1, 1] action mapped onto the env's own bounds [0, 4] (unclipped, as in training).
+    np.testing.assert_allclose(action, (outputs["action"][0] + 1) / 2 * 4, rtol=1e-5, atol=1e-5)
+    assert agent.evaluate(episodes=1)["lengths"] == [12]
+    with pytest.raises(EnvError, match="trained with an env_fn; pass it again"):
+        director.load(logdir)
