@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import pathlib
 import pickle
+import sys
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -156,6 +157,10 @@ def _conversions(config: cfg.Config, env_fn):
 
 
 def _picklable(function) -> bool:
+    """Whether env worker processes can receive `function` (a notebook's own functions they cannot import)."""
+    main = sys.modules.get("__main__")
+    if getattr(function, "__module__", None) == "__main__" and not hasattr(main, "__file__"):
+        return False
     try:
         pickle.dumps(function)
     except (pickle.PicklingError, AttributeError, TypeError):

@@ -80,7 +80,7 @@ def configure_headless_gl() -> str:
 
 
 def fast_render_settings(visual, size: tuple[int, int]) -> None:
-    """Cheap offscreen rendering (machine.md): 256² shadow map, an offscreen buffer of
+    """Cheap offscreen rendering (docs/envs.md, Benchmark): 256² shadow map, an offscreen buffer of
     the render size, no multisampling. `visual` is `MjModel.vis` or an MJCF
     `<visual>` element; apply before the first render."""
     height, width = int(size[0]), int(size[1])
