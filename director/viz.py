@@ -5,9 +5,11 @@
 Curves: the metric's values from each run's `metrics.jsonl` against the env
 step, written as PNG and SVG (`FILE` with both suffixes; default
 `<first logdir>/viz/<metric>.png`). Runs whose configs are equal except for
-`seed` and `logdir` form one group, drawn as the mean over its runs with a
-band of ± one standard error, after averaging each run within the bins of a
-common step grid; a group of one run is drawn as its raw values.
+`seed` and `logdir` form one group, drawn as the interquartile mean over its
+runs with a 95% percentile-bootstrap confidence band, after averaging each run
+within the bins of a common step grid; a group of one run is drawn as its raw
+values (with markers when it has one or two points). Legends name the config
+values that differ between groups, task and agent first.
 
 Acting strip: the latest episode video with goals (`episode_policy_image_with_goal`,
 frames [T, H, 2W, C] = env frame | decoded goal) becomes `X/viz/acting_goals.png`:
@@ -89,14 +91,11 @@ def group_runs(runs: list[Run]) -> list[list[Run]]:
     return [members for _, members in groups]
 
 
-def binned_mean_se(curves: list[tuple[np.ndarray, np.ndarray]], bins: int
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Mean ± standard error over runs on a common step grid.
+def bin_runs(curves: list[tuple[np.ndarray, np.ndarray]], bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """(bin centres [bins], each run's mean within each bin [runs, bins], NaN where it has no value).
 
-    Each run's values [K] are averaged within `bins` equal bins of [0, largest step of all runs]
-    (a bin includes its left edge; the last one also its right edge). Returns (bin centres [bins],
-    mean over the runs with a value in the bin [bins], standard error std(ddof=1)/sqrt(n) [bins],
-    n [bins]); the mean is NaN where n = 0 and the standard error where n < 2.
+    The bins split [0, largest step of all runs] evenly; a bin includes its left edge, the last one
+    also its right edge.
     """
     top = max((steps.max() for steps, _ in curves if len(steps)), default=0.0)
     edges = np.linspace(0.0, max(top, 1.0), bins + 1)
@@ -106,24 +105,51 @@ def binned_mean_se(curves: list[tuple[np.ndarray, np.ndarray]], bins: int
         sums = np.bincount(index, values, minlength=bins)
         counts = np.bincount(index, minlength=bins)
         per_run[row, counts > 0] = sums[counts > 0] / counts[counts > 0]
+    return (edges[:-1] + edges[1:]) / 2, per_run
+
+
+def iqm(values: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Interquartile mean: the mean after cutting floor(n/4) of the smallest and of the largest values."""
+    values = np.sort(values, axis=axis)
+    n = values.shape[axis]
+    cut = n // 4
+    return np.take(values, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def binned_iqm_ci(curves: list[tuple[np.ndarray, np.ndarray]], bins: int, level: float = 0.95,
+                  reps: int = 2000, seed: int = 0):
+    """Interquartile mean over runs per bin, with a percentile bootstrap confidence interval over runs.
+
+    Returns (centres [bins], IQM [bins], low [bins], high [bins], n [bins]); the IQM is NaN where no
+    run has a value, the interval where fewer than 2 do. The bootstrap resamples the runs with a value
+    in the bin `reps` times with replacement (`seed` fixes it), as rliable does for seeds.
+    """
+    centres, per_run = bin_runs(curves, bins)
+    rng = np.random.default_rng(seed)
+    middle, low, high = (np.full(bins, np.nan) for _ in range(3))
     n = np.sum(~np.isnan(per_run), axis=0)
-    safe = np.where(np.isnan(per_run), 0.0, per_run)
-    mean = np.where(n > 0, safe.sum(0) / np.maximum(n, 1), np.nan)
-    squares = np.where(np.isnan(per_run), 0.0, (per_run - mean) ** 2).sum(0)
-    se = np.where(n > 1, np.sqrt(squares / np.maximum(n - 1, 1)) / np.sqrt(np.maximum(n, 1)), np.nan)
-    return (edges[:-1] + edges[1:]) / 2, mean, se, n
+    for j in np.flatnonzero(n):
+        values = per_run[~np.isnan(per_run[:, j]), j]
+        middle[j] = iqm(values)
+        if len(values) > 1:
+            resampled = iqm(values[rng.integers(0, len(values), (reps, len(values)))])
+            low[j], high[j] = np.quantile(resampled, [(1 - level) / 2, (1 + level) / 2])
+    return centres, middle, low, high, n
 
 
 def group_labels(groups: list[list[Run]]) -> list[str]:
-    """A legend label per group: the config values that tell the groups apart, else the run names."""
+    """A legend label per group: the config values that tell the groups apart (task and agent first), else the
+    run names (also for runs without a config.yaml)."""
     configs = [g[0].config or {} for g in groups]
-    keys = sorted({k for c in configs for k in c if k not in GROUP_IGNORES})
-    differing = [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]
+    known = [c for c in configs if c]  # runs without a config.yaml are named, not compared
+    keys = sorted({k for c in known for k in c if k not in GROUP_IGNORES},
+                  key=lambda k: (k not in ("task", "agent"), k != "task", k))
+    differing = [k for k in keys if len({repr(c.get(k)) for c in known}) > 1]
     labels = []
     for group, config in zip(groups, configs):
         if differing and group[0].config is not None:
-            label = ", ".join(f"{k}={config.get(k)}" for k in differing[:3])
-            label += ", ..." if len(differing) > 3 else ""
+            label = ", ".join(f"{k}={config.get(k)}" for k in differing[:4])
+            label += f", +{len(differing) - 4} more" if len(differing) > 4 else ""
         else:
             label = group[0].name if len(group) == 1 else " + ".join(r.name for r in group[:2])
         if len(group) > 1:
@@ -144,19 +170,21 @@ def plot_curves(runs: list[Run], metric: str, out: pathlib.Path, bins: int = 50)
         curves = [run.curve(metric) for run in group]
         if len(group) == 1:
             steps, values = curves[0]
-            axes.plot(steps, values, color=color, label=label, linewidth=1.2)
+            axes.plot(steps, values, color=color, label=label, linewidth=1.2,
+                      marker="o" if len(steps) < 3 else None)  # a single point is a marker, not an invisible line
             continue
-        centres, mean, se, n = binned_mean_se(curves, bins)
+        centres, middle, low, high, n = binned_iqm_ci(curves, bins)
         keep = n > 0  # bins without a value are bridged, not drawn as gaps
-        centres, mean, se = centres[keep], mean[keep], np.nan_to_num(se[keep])
-        axes.plot(centres, mean, color=color, label=label, linewidth=1.5)
-        axes.fill_between(centres, mean - se, mean + se, color=color, alpha=0.25, linewidth=0)
+        centres, middle = centres[keep], middle[keep]
+        low, high = np.where(np.isnan(low[keep]), middle, low[keep]), np.where(np.isnan(high[keep]), middle, high[keep])
+        axes.plot(centres, middle, color=color, label=label, linewidth=1.5, marker="o" if len(centres) < 3 else None)
+        axes.fill_between(centres, low, high, color=color, alpha=0.25, linewidth=0)
     axes.set_xlabel("env step")
     axes.set_ylabel(metric)
     axes.grid(alpha=0.3)
     axes.legend(loc="best", fontsize="small")
     if any(len(g) > 1 for g in groups):
-        axes.set_title("mean ± standard error over seeds", fontsize="small")
+        axes.set_title("interquartile mean over seeds, 95% bootstrap confidence interval", fontsize="small")
     paths = []
     with matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG keeps its text as text
         for suffix in (".png", ".svg"):

@@ -10,26 +10,39 @@ import pytest
 from director import cli
 from director import config as cfg
 from director.logger import write_mp4
-from director.viz import Run, binned_mean_se, goal_strip, group_labels, group_runs
+from director.viz import Run, binned_iqm_ci, goal_strip, group_labels, group_runs, iqm
 
 
-def test_binned_mean_and_standard_error_against_hand_computation():
-    a = (np.array([0.0, 10, 20, 30]), np.array([1.0, 2, 3, 4]))
-    b = (np.array([5.0, 25]), np.array([3.0, 5]))
-    centres, mean, se, n = binned_mean_se([a, b], bins=3)  # edges 0, 10, 20, 30
+def test_binned_iqm_and_bootstrap_interval_against_hand_computation():
+    a = (np.array([0.0, 5, 15, 25]), np.array([1.0, 3, 10, 7]))
+    b = (np.array([2.0, 28]), np.array([5.0, 9]))
+    c = (np.array([1.0, 30]), np.array([100.0, 9]))
+    d = (np.array([3.0]), np.array([-100.0]))
+    centres, middle, low, high, n = binned_iqm_ci([a, b, c, d], bins=3)  # edges 0, 10, 20, 30
     np.testing.assert_allclose(centres, [5, 15, 25])
-    # a: bin0 {0} -> 1, bin1 {10} -> 2, bin2 {20, 30} -> 3.5; b: bin0 {5} -> 3, bin1 none, bin2 {25} -> 5
-    np.testing.assert_array_equal(n, [2, 1, 2])
-    np.testing.assert_allclose(mean, [2.0, 2.0, 4.25])
-    np.testing.assert_allclose(se[[0, 2]], [np.std([1, 3], ddof=1) / np.sqrt(2),
-                                            np.std([3.5, 5], ddof=1) / np.sqrt(2)])
-    assert np.isnan(se[1])  # one run: no standard error
+    assert list(n) == [4, 1, 3]
+    # Bin 0: run means 2, 5, 100, -100 -> the IQM cuts one from each end: mean(2, 5) = 3.5.
+    assert middle[0] == pytest.approx(3.5)
+    assert middle[1] == 10 and np.isnan(low[1]) and np.isnan(high[1])  # one run: no interval
+    assert middle[2] == pytest.approx(np.mean([7, 9, 9]))  # 3 values: nothing cut
+    assert -100 <= low[0] < 3.5 < high[0] <= 100 and low[2] <= middle[2] <= high[2]
+    assert iqm(np.arange(8.0)) == pytest.approx(3.5) and iqm(np.array([1.0, 2.0, 3.0, 1e9])) == pytest.approx(2.5)
+    again = binned_iqm_ci([a, b, c, d], bins=3)
+    np.testing.assert_array_equal(again[2], low)  # the bootstrap is seeded
 
 
-def test_binned_mean_marks_empty_bins():
-    _, mean, se, n = binned_mean_se([(np.array([0.0, 100]), np.array([1.0, 2]))] * 2, bins=4)
-    np.testing.assert_array_equal(n, [2, 0, 0, 2])
-    assert np.isnan(mean[1:3]).all() and se[0] == 0 and mean[3] == 2
+def test_binned_iqm_marks_empty_bins():
+    _, middle, low, _, n = binned_iqm_ci([(np.array([0.0, 100]), np.array([1.0, 2]))] * 2, bins=4)
+    assert list(n) == [2, 0, 0, 2] and np.isnan(middle[1]) and np.isnan(low[2])
+    assert middle[0] == 1 and middle[3] == 2 and low[0] == 1  # identical runs: a zero-width interval
+
+
+def test_labels_put_the_task_first_and_name_runs_without_a_config(tmp_path):
+    runs = [Run(tmp_path / "x", {"task": "pinpad_three", "agent": "dreamer", "batch_size": 8}, []),
+            Run(tmp_path / "y", {"task": "pinpad_five", "agent": "director", "batch_size": 8}, []),
+            Run(tmp_path / "z", None, [])]
+    assert group_labels([[r] for r in runs]) == ["task=pinpad_three, agent=dreamer", "task=pinpad_five, agent=director",
+                                                 "z"]
 
 
 def run(name, seed=0, agent="dreamer", config=True):
