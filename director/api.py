@@ -56,9 +56,8 @@ def train(task: str | None = None, *, steps: int | None = None, agent: str | Non
             values["env.parallel"] = "none"
     files = [] if config is None else [config]
     run_config, run_logdir = resolve.resolve_run(configs or (), values, files)
-    run_config.save(run_logdir / "config.yaml")
     print(f"[train] agent {run_config.agent}, task {run_config.task}, logdir {run_logdir}")
-    build.train(run_config, env_fn=env_fn)
+    build.train(run_config, env_fn=env_fn)  # writes config.yaml once the run is built
     return run_logdir
 
 
@@ -69,12 +68,11 @@ def load(logdir: str | pathlib.Path, checkpoint: str | pathlib.Path | None = Non
     `env_fn` is needed for a run trained with one: it tells the agent the env's raw spaces.
     """
     from director.run.build import resolve_device
-    from director.run.evaluate import load_run
+    from director.run.evaluate import run_config
     torch_device = resolve_device(device)
-    run_config, state, path = load_run(pathlib.Path(logdir), pathlib.Path(checkpoint) if checkpoint else None,
-                                       torch_device)
-    run_config = run_config.update({"device": str(torch_device)}, source="director.load")
-    return TrainedAgent(run_config, state, path, torch_device, env_fn)
+    logdir, checkpoint = pathlib.Path(logdir), pathlib.Path(checkpoint) if checkpoint else None
+    config = run_config(logdir, checkpoint).update({"device": str(torch_device)}, source="director.load")
+    return TrainedAgent(config, logdir, checkpoint, torch_device, env_fn)
 
 
 class TrainedAgent:
@@ -85,17 +83,18 @@ class TrainedAgent:
     `agent`, the Director, Dreamer or random agent itself.
     """
 
-    def __init__(self, config: cfg.Config, state: dict[str, Any], checkpoint: pathlib.Path, device,
+    def __init__(self, config: cfg.Config, logdir: pathlib.Path, checkpoint: pathlib.Path | None, device,
                  env_fn: Callable[[], gym.Env] | None = None):
-        from director import checkpoint as ckpt
         from director.run.build import make_agent
+        from director.run.evaluate import load_weights
         from director.spaces import ActionSpace
-        self.config, self.checkpoint, self.env_fn = config, checkpoint, env_fn
-        self.step = int(state.get("step", 0))
+        self.config, self.env_fn = config, env_fn
         self.observation_space, action_space, self._observation, self._action = _conversions(config, env_fn)
         self.action_space = ActionSpace(action_space)
         self.agent = make_agent(config, self.observation_space, self.action_space, device)
-        ckpt.load_into(self.agent, state["agent"], "agent")
+        # The newest usable checkpoint (or `checkpoint`); nothing in the logdir is changed.
+        self.checkpoint, state = load_weights(self.agent, logdir, checkpoint, device, set_aside=False)
+        self.step = int(state.get("step", 0))
 
     def act(self, obs: Any, state: Any = None, reward: float = 0.0, deterministic: bool = True) -> tuple[Any, Any]:
         """(action for the env, the agent's next state) for one observation of the env.

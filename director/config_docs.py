@@ -42,7 +42,7 @@ def summary(key: str) -> str:
 def preset_lines() -> dict[str, str]:
     """{preset: one line} for every preset of configs.yaml, in its order."""
     lines = _docs()["presets"]
-    return {name: lines.get(name, "") for name in cfg.presets() if name not in ("defaults", "ranges")}
+    return {name: lines.get(name, "") for name in cfg.presets() if name not in cfg.NOT_PRESETS}
 
 
 def undocumented() -> list[str]:

@@ -77,6 +77,8 @@ keys:
   env.episodic: 'DMLab: every episode end is terminal'
   env.restart: 'restart env worker processes that crash or hang'
   env.timeout: 'seconds an env worker may take for one step before it is restarted'
+  env.max_failures: 'failed starts or steps of one env in a row before the run stops with an error'
+  env.backoff: 'seconds before the second restart in a row of an env, doubling after each further one'
   env.again: 'LocoNav: the goal respawns after it is reached'
   env.termination: 'LocoNav: the episode ends when the walker falls over'
   env.weaker: 'LocoNav: scale of the actions (below 1: a weaker walker)'

@@ -15,18 +15,21 @@ appears) and an empty cell where a record lacks one.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
 import pathlib
 import sys
+import threading
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable
+from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable, storage_error
+from director.console import say
 
 
 def to_scalar(value: Any) -> float | None:
@@ -104,7 +107,7 @@ class TerminalOutput:
         extra = len(scalars) - sum(1 for k in self.SHOWN if k in scalars)
         if extra > 0:
             parts.append(f"(+{extra} metrics in metrics.jsonl)")
-        print(" | ".join(parts), file=self.stream, flush=True)
+        say(" | ".join(parts), file=self.stream)  # a closed pipe does not stop the run
 
 
 class JSONLOutput:
@@ -119,23 +122,20 @@ class JSONLOutput:
         append_bytes(self.path, (json.dumps(record, allow_nan=False) + "\n").encode())
 
     def truncate_after(self, step: int) -> int:
-        """Drops records with step > `step` (after resuming from a checkpoint); returns how many."""
+        """Drops records with step > `step` (after resuming from a checkpoint) and lines that are not
+        records (cut by a crash, or damaged); returns how many lines were dropped."""
         if not self.path.exists():
             return 0
-        text = self.path.read_text()
+        data = self.path.read_bytes()
         kept, dropped = [], 0
-        for line in text.splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                dropped += 1  # a line cut by a crash
-                continue
-            if record.get("step", 0) > step:
+        for line in data.splitlines():
+            record = parse_record(line)
+            if record is None or record["step"] > step:
                 dropped += 1
             else:
                 kept.append(line)
-        if dropped or (text and not text.endswith("\n")):  # never append onto a cut line
-            atomic_write_bytes(self.path, "".join(line + "\n" for line in kept).encode())
+        if dropped or (data and not data.endswith(b"\n")):  # never append onto a cut line
+            atomic_write_bytes(self.path, b"".join(line + b"\n" for line in kept))
         return dropped
 
 
@@ -218,18 +218,30 @@ OUTPUTS = ("terminal", "jsonl", "tensorboard", "csv", "wandb")
 
 
 class TensorBoardOutput:
+    """TensorBoard event files; any OSError of the event writer (a full disk) is a StorageError.
+
+    The event file is created at the first write, so an output that never writes leaves no file.
+    """
+
     def __init__(self, logdir: pathlib.Path, purge_step: int | None = None):
-        from torch.utils.tensorboard import SummaryWriter
-        try:
-            self.writer = SummaryWriter(str(logdir), max_queue=1000, flush_secs=30, purge_step=purge_step)
-        except OSError as error:
-            raise StorageError(error.errno, f"cannot write TensorBoard events to {logdir}: "
-                               f"{error.strerror}") from error
+        self.logdir, self.purge_step = logdir, purge_step
+        self._writer = None
+
+    @property
+    def writer(self):
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+            _quiet_event_writer_threads()
+            with self._storage():
+                self._writer = SummaryWriter(str(self.logdir), max_queue=1000, flush_secs=30,
+                                             purge_step=self.purge_step)
+        return self._writer
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
-        for key, value in scalars.items():
-            if math.isfinite(value):
-                self.writer.add_scalar(key, value, step)
+        with self._storage():
+            for key, value in scalars.items():
+                if math.isfinite(value):
+                    self.writer.add_scalar(key, value, step)
 
     def video(self, step: int, name: str, frames: np.ndarray, fps: int = 20) -> None:
         # add_video needs moviepy 1.x and silently writes nothing with 2.x, so
@@ -238,17 +250,49 @@ class TensorBoardOutput:
         frames = to_uint8(frames)
         image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
                               encoded_image_string=encode_gif(frames, fps))
-        self.writer._get_file_writer().add_summary(
-            Summary(value=[Summary.Value(tag=name, image=image)]), step)
+        with self._storage():
+            self.writer._get_file_writer().add_summary(
+                Summary(value=[Summary.Value(tag=name, image=image)]), step)
 
     def image(self, step: int, name: str, image: np.ndarray) -> None:
-        self.writer.add_image(name, to_uint8(image), step, dataformats="HWC")
+        with self._storage():
+            self.writer.add_image(name, to_uint8(image), step, dataformats="HWC")
 
     def flush(self) -> None:
-        self.writer.flush()
+        if self._writer is not None:
+            with self._storage():
+                self._writer.flush()
 
     def close(self) -> None:
-        self.writer.close()
+        if self._writer is not None:
+            with self._storage():
+                self._writer.close()
+
+    @contextlib.contextmanager
+    def _storage(self):
+        try:
+            yield
+        except OSError as error:
+            raise storage_error(error, f"cannot write TensorBoard events to {self.logdir}") from error
+
+
+def _quiet_event_writer_threads() -> None:
+    """Keeps the traceback of TensorBoard's writer thread off stderr when a write fails (once per process).
+
+    The thread stores its error, which the writer raises again in the calling thread, where
+    `TensorBoardOutput` turns it into a StorageError; the thread's own traceback is noise.
+    """
+    from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
+    previous = threading.excepthook
+    if getattr(previous, "quiet_event_writers", False):
+        return
+
+    def hook(args):
+        if isinstance(args.thread, _AsyncWriterThread) and isinstance(args.exc_value, OSError):
+            return
+        previous(args)
+    hook.quiet_event_writers = True
+    threading.excepthook = hook
 
 
 class Logger:
@@ -330,22 +374,43 @@ class Logger:
         if self.tensorboard:
             self.tensorboard.flush()
 
-    def close(self) -> None:
+    def close(self, quiet: bool = False) -> None:
+        """Closes the event file; `quiet` drops a StorageError (while another error is reported)."""
         if self.tensorboard:
-            self.tensorboard.close()
+            try:
+                self.tensorboard.close()
+            except StorageError:
+                if not quiet:
+                    raise
         if self.wandb:
             self.wandb.close()
 
 
-def read_metrics(path: str | pathlib.Path) -> list[dict]:
-    """All records of a metrics.jsonl (skipping a line a crash cut short)."""
-    records = []
-    for line in pathlib.Path(path).read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return records
+def parse_record(line: bytes) -> dict | None:
+    """One metrics.jsonl line as a record, or None for a line that is not one: cut short, not
+    UTF-8, not a JSON object, or without a finite numeric `step`."""
+    try:
+        record = json.loads(line.decode("utf-8"))
+    except ValueError:  # UnicodeDecodeError and JSONDecodeError
+        return None
+    if not isinstance(record, dict):
+        return None
+    step = record.get("step")
+    if isinstance(step, bool) or not isinstance(step, (int, float)) or not math.isfinite(step):
+        return None
+    return record
+
+
+def read_metrics(path: str | pathlib.Path) -> tuple[list[dict], int]:
+    """(records, number of lines skipped) of a metrics.jsonl; see `parse_record` for what is skipped."""
+    records, skipped = [], 0
+    for line in pathlib.Path(path).read_bytes().splitlines():
+        record = parse_record(line)
+        if record is None:
+            skipped += line.strip() != b""
+        else:
+            records.append(record)
+    return records, skipped
 
 
 def encode_png(image: np.ndarray) -> bytes:

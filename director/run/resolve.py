@@ -65,7 +65,12 @@ def resolve_run(names: Iterable[str] = (), overrides: Mapping[str, Any] | None =
     requested = requested.update(overrides)
     logdir = pathlib.Path(requested.logdir or default_logdir(requested))
     saved_path = logdir / "config.yaml"
-    if saved_path.exists():
+    try:
+        resuming = saved_path.exists()
+    except OSError as error:  # e.g. a name too long for the file system
+        from director.checkpoint import storage_error
+        raise storage_error(error, f"the logdir {logdir} cannot be used") from None
+    if resuming:
         saved = cfg.Config.load(saved_path)
         config = saved
         blocks = cfg.presets()

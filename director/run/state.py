@@ -8,6 +8,7 @@ torch's random generators, the metrics gathered since the last log line and the 
 
 from __future__ import annotations
 
+import pathlib
 from collections import defaultdict
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -54,23 +55,28 @@ class RunState:
                 load_into(part, state[name], name)
 
 
-def resume(state: RunState, checkpoints: CheckpointDir, logger: Logger, step: Callable[[], int],
-           device: str | torch.device) -> bool:
-    """Loads the newest readable checkpoint into `state`, if any, and drops the metric records after its step.
+def restore(state: RunState, checkpoints: CheckpointDir, device: str | torch.device) -> pathlib.Path | None:
+    """Loads the newest usable checkpoint into `state`; returns its path, or None when there is none.
+
+    A newer checkpoint that cannot be loaded into `state` is renamed aside (CheckpointDir.load_latest);
+    nothing else is written.
+    """
+    found = checkpoints.load_latest(map_location=device, use=state.load_state_dict)
+    return found[0] if found is not None else None
+
+
+def resume_logs(logger: Logger, step: int, restored: pathlib.Path | None) -> None:
+    """Drops the metric records after the restored `step` and says so.
 
     Without a checkpoint every record is dropped: they belong to a run that died before its first
-    checkpoint and whose steps are about to be taken again. `step()` reads the restored step.
+    checkpoint and whose steps are about to be taken again.
     """
-    found = checkpoints.load_latest(map_location=device)
-    if found is not None:
-        state.load_state_dict(found[1])
-    dropped = logger.resume(step())
-    if found is not None:
-        print(f"[train] resumed from {found[0].name} at step {step():,}"
+    dropped = logger.resume(step)
+    if restored is not None:
+        print(f"[train] resumed from {restored.name} at step {step:,}"
               + (f" ({dropped} metric records after it dropped)" if dropped else ""))
     elif dropped:
         print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
-    return found is not None
 
 
 def keep() -> None:

@@ -25,11 +25,11 @@ from director.agent import Agent
 from director.logger import Logger, to_scalar
 from director.replay import Replay
 from director.run.control import Clocks, Rate, Settings, StopSignals, Timer
-from director.run.driver import Driver
+from director.run.driver import Driver, EnvFailed
 from director.run.episodes import EpisodeLengths, EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
 from director.run.progress import ProgressBar
-from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep, resume
+from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep, restore, resume_logs
 
 
 @dataclasses.dataclass
@@ -60,6 +60,7 @@ class Trainer:
         self.videos = VideoRecorder(s.log_keys_video)
         self.pending = PendingMetrics()
         self.phase: Phase | None = None
+        self.restored: pathlib.Path | bool | None = None  # the checkpoint restored, False: none, None: not yet
         self._rate = Rate()
         self._record = [self._count, replay.add, self._add_episode]  # per transition while the replay fills
         self._lengths = EpisodeLengths(replay.chunk, task)  # the prefills stop early when episodes are too short
@@ -77,9 +78,14 @@ class Trainer:
 
     # --- the phases ---------------------------------------------------------
     def run(self) -> None:
-        """Prefills, trains to `settings.steps` and saves; on SIGINT/SIGTERM saves and raises Interrupted."""
+        """Prefills, trains to `settings.steps` and saves; on SIGINT/SIGTERM saves and raises Interrupted.
+
+        Restores the newest usable checkpoint first, unless `restore()` was called already.
+        An env that fails for good (EnvFailed) stops the run with a checkpoint once training began.
+        """
         with StopSignals() as self._stop:
-            resumed = self.restore()
+            resumed = self.restore() if self.restored is None else bool(self.restored)
+            resume_logs(self.logger, self.step, self.restored or None)
             print(f"[train] replay holds {self.replay.episodes} episodes, {self.replay.steps:,} steps")
             self.progress = ProgressBar(self.settings.steps, self.step, self.settings.progress)
             try:
@@ -143,9 +149,19 @@ class Trainer:
 
         while not phase.done():
             self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None)
-            self.driver.step(act)
+            try:
+                self.driver.step(act)
+            except EnvFailed as error:
+                raise self._env_failed(error, phase) from error
             for hook in phase.after_step:
                 hook()
+
+    def _env_failed(self, error: EnvFailed, phase: Phase) -> EnvFailed:
+        """The error to stop with after an env failed for good: with a checkpoint once training began."""
+        if phase.training:
+            return EnvFailed(f"{error}; stopped at step {self.step:,} with a checkpoint in {self._save_and_flush()}; "
+                             f"the same command continues")
+        return EnvFailed(f"{error}; stopped at step {self.step:,} while prefilling, before the first checkpoint")
 
     # --- per env transition -------------------------------------------------
     def _count(self, transition: dict, worker: int) -> None:
@@ -222,5 +238,13 @@ class Trainer:
         return path
 
     def restore(self) -> bool:
-        """Loads the newest readable checkpoint, if any, and drops the metric records after its step."""
-        return resume(self.state, self.checkpoints, self.logger, lambda: self.step, self.device)
+        """Loads the newest usable checkpoint, if any; writes nothing but the renaming aside of an
+        unusable newer one (checkpoint.CheckpointDir.load_latest).
+
+        The optimisers' counts of consecutive skipped updates start from zero: the run stops after
+        `max_nonfinite` skips in a row in this process, not after a count an old checkpoint holds.
+        """
+        found = restore(self.state, self.checkpoints, self.device)
+        self.learner.forget_skips()
+        self.restored = found or False
+        return found is not None
