@@ -156,7 +156,6 @@ register(Suite(
     pattern=r"dmlab_\w+",
     factory="director.envs.dmlab:make",
     tasks=importlib.import_module("director.envs.dmlab").TASKS,
-    extra="dmlab",
 ))
 
 register(Suite(
@@ -164,4 +163,12 @@ register(Suite(
     pattern=r"gym:.+",
     factory="director.envs.gym_env:make",
     tasks=("gym:CartPole-v1",),
+))
+
+# Envs of the Python API's `env_fn` (director.train(env_fn=...)); the name alone cannot build them.
+register(Suite(
+    name="custom",
+    pattern=r"custom:.+",
+    factory="director.envs.gym_env:make_custom",
+    tasks=(),
 ))

@@ -76,8 +76,10 @@ def env_options(config) -> dict[str, Any]:
             if key not in DRIVER_OPTIONS and (key in takes or value != defaults[key])}
 
 
-def make_driver(config, amount: int | None = None) -> Driver:
-    make = functools.partial(make_env, config.task, **env_options(config))
+def make_driver(config, amount: int | None = None, env_fn=None) -> Driver:
+    """The envs of `config.task`; `env_fn` builds those of a `custom:` task (the Python API)."""
+    options = env_options(config) | ({"env_fn": env_fn} if env_fn is not None else {})
+    make = functools.partial(make_env, config.task, **options)
     e = config.env
     return Driver([make] * (amount or e.amount), parallel=e.parallel == "process", restart=e.restart,
                   timeout=e.timeout, seed=config.seed, max_failures=e.max_failures, backoff=e.backoff)
@@ -112,8 +114,9 @@ def settings(config) -> Settings:
     t = config.train
     return Settings(steps=t.steps, train_every=t.train_every, train_steps=t.train_steps, train_fill=t.train_fill,
                     eval_fill=t.eval_fill, pretrain=t.pretrain, log_every=t.log_every, save_every=t.save_every,
-                    video_every=t.video_every, report_every=t.report_every, batch_size=config.batch_size,
-                    max_nonfinite=t.max_nonfinite, log_keys_video=tuple(t.log_keys_video))
+                    log_seconds=t.log_seconds, save_seconds=t.save_seconds, video_every=t.video_every,
+                    report_every=t.report_every, batch_size=config.batch_size, max_nonfinite=t.max_nonfinite,
+                    log_keys_video=tuple(t.log_keys_video), progress=config.logger.progress)
 
 
 def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, device: torch.device) -> Trainer:
@@ -131,10 +134,10 @@ def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, 
     return Trainer(make_agent(config, driver.obs_space, driver.act_space, device),
                    RandomAgent(driver.act_space, config.seed), replay, driver, logger,
                    ckpt.CheckpointDir(logdir / "checkpoints", t.keep_checkpoints), settings(config), episodes,
-                   eval_replay=eval_replay, device=device, config=config.to_dict())
+                   eval_replay=eval_replay, device=device, config=config.to_dict(), task=config.task)
 
 
-def train(config) -> None:
+def train(config, env_fn=None) -> None:
     """Trains (or resumes) the run in `config.logdir`, holding the logdir's lock (director/lock.py).
 
     Order: device, lock, the driver, replays, agent and checkpoint are built and loaded, and only
@@ -148,16 +151,17 @@ def train(config) -> None:
     try:
         device = setup_torch(config)
         with LogdirLock(logdir, "train"):
-            _train(config, logdir, device)
+            _train(config, logdir, device, env_fn)
     except TrainingDiverged as error:
         raise RunFailed(f"error: {error}", status=1) from error
     except (ckpt.StorageError, ckpt.CheckpointError, EnvFailed, LogdirLocked) as error:
         raise RunFailed(f"error: {error}") from error
 
 
-def _train(config, logdir: pathlib.Path, device: torch.device) -> None:
-    logger = Logger(logdir, total_steps=config.train.steps)  # writes nothing before the first log
-    driver = make_driver(config)
+def _train(config, logdir: pathlib.Path, device: torch.device, env_fn=None) -> None:
+    logger = Logger(logdir, total_steps=config.train.steps, outputs=tuple(config.logger.outputs),
+                    wandb_project=config.logger.wandb_project, config=config.to_dict())  # nothing before the first log
+    driver = make_driver(config, env_fn=env_fn)
     try:
         trainer = build_trainer(config, logdir, logger, driver, device)
         trainer.restore()

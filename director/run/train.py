@@ -22,12 +22,13 @@ import torch
 
 from director import checkpoint as ckpt
 from director.agent import Agent
-from director.logger import Logger
+from director.logger import Logger, to_scalar
 from director.replay import Replay
-from director.run.control import Clocks, Rate, Settings, StopSignals
+from director.run.control import Clocks, Rate, Settings, StopSignals, Timer
 from director.run.driver import Driver, EnvFailed
-from director.run.episodes import EpisodeStats, VideoRecorder
+from director.run.episodes import EpisodeLengths, EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
+from director.run.progress import ProgressBar
 from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep, restore, resume_logs
 
 
@@ -44,7 +45,8 @@ class Phase:
 class Trainer:
     def __init__(self, agent: Agent, random_agent: Agent, replay: Replay, driver: Driver, logger: Logger,
                  checkpoints: ckpt.CheckpointDir, settings: Settings, episodes: EpisodeStats,
-                 eval_replay: Replay | None = None, device: str | torch.device = "cpu", config: dict | None = None):
+                 eval_replay: Replay | None = None, device: str | torch.device = "cpu", config: dict | None = None,
+                 task: str = "the task"):
         self.agent, self.random_agent, self.replay, self.eval_replay = agent, random_agent, replay, eval_replay
         self.driver, self.logger, self.checkpoints, self.settings = driver, logger, checkpoints, settings
         self.episodes, self.device = episodes, device
@@ -53,13 +55,16 @@ class Trainer:
         self.step, self.logged_step = 0, -1  # env steps (summed over envs), the step of the last log line
         self.clocks = Clocks(train=s.train_every, log=s.log_every, save=s.save_every, video=s.video_every,
                              report=s.report_every or s.log_every)
+        self.log_timer, self.save_timer = Timer(s.log_seconds), Timer(s.save_seconds)  # besides the step clocks
+        self.progress = ProgressBar(s.steps, enabled=False)
         self.videos = VideoRecorder(s.log_keys_video)
         self.pending = PendingMetrics()
         self.phase: Phase | None = None
         self.restored: pathlib.Path | bool | None = None  # the checkpoint restored, False: none, None: not yet
         self._rate = Rate()
         self._record = [self._count, replay.add, self._add_episode]  # per transition while the replay fills
-        self._periodic = [self._video_if_due, self._log_if_due]
+        self._lengths = EpisodeLengths(replay.chunk, task)  # the prefills stop early when episodes are too short
+        self._periodic = [self._video_if_due, self._log_if_due, self._show_progress]
         driver.on_step(lambda transition, worker: [f(transition, worker) for f in self.phase.on_transition])
         self.state = RunState()
         self.state.add(step=Attribute(self, "step"), updates=Attribute(self.learner, "updates"), every=self.clocks,
@@ -82,10 +87,14 @@ class Trainer:
             resumed = self.restore() if self.restored is None else bool(self.restored)
             resume_logs(self.logger, self.step, self.restored or None)
             print(f"[train] replay holds {self.replay.episodes} episodes, {self.replay.steps:,} steps")
-            self._eval_prefill()
-            if not resumed or self.replay.episodes == 0:
-                self._prefill()
-            self._train()
+            self.progress = ProgressBar(self.settings.steps, self.step, self.settings.progress)
+            try:
+                self._eval_prefill()
+                if not resumed or self.replay.episodes == 0:
+                    self._prefill()
+                self._train()
+            finally:
+                self.progress.close()
             if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
                 self._log(report=True)
             self.save()
@@ -105,8 +114,9 @@ class Trainer:
             return len(steps) >= fill and replay.episodes > 0
 
         self.driver.reset()
-        self._run(Phase("eval prefill", self.random_agent, [replay.add, lambda t, worker: steps.append(worker)],
-                        [], done))
+        self._run(Phase("eval prefill", self.random_agent,
+                        [replay.add, self._lengths.add, lambda t, worker: steps.append(worker)],
+                        [self._lengths.check], done))
         self.driver.reset()  # the train replay starts from fresh episodes
 
     def _prefill(self) -> None:
@@ -114,7 +124,8 @@ class Trainer:
         s = self.settings
         if self.step < s.train_fill or not self.replay.episodes:
             print(f"[train] prefilling the replay with the random agent ({s.train_fill:,} steps)")
-            self._run(Phase("prefill", self.random_agent, self._record, self._periodic,
+            self._run(Phase("prefill", self.random_agent, self._record + [self._lengths.add],
+                            self._periodic + [self._lengths.check],
                             lambda: self.step >= s.steps or (self.step >= s.train_fill and self.replay.episodes > 0)))
         for _ in range(s.pretrain if self.replay.episodes else 0):
             self._update()
@@ -128,6 +139,7 @@ class Trainer:
 
     def _run(self, phase: Phase) -> None:
         self.phase = phase
+        self.progress.phase(phase.name)
 
         def act(obs, state):
             outputs, state = phase.agent.policy(obs, state, "train", video=self.videos.recording(obs))
@@ -156,7 +168,9 @@ class Trainer:
         self.step += 1
 
     def _add_episode(self, transition: dict, worker: int) -> None:
-        self.pending.add(self.episodes.add(transition, worker) or {})
+        metrics = self.episodes.add(transition, worker) or {}
+        self.pending.add(metrics)
+        self.progress.note(metrics)
 
     def _update_if_due(self, transition: dict, worker: int) -> None:
         if self.clocks["train"](self.step):
@@ -164,7 +178,10 @@ class Trainer:
                 self._update()
 
     def _update(self) -> None:
-        self.pending.add(self.learner.update(), "train/")
+        metrics = {f"train/{k}": v for k, v in self.learner.update().items()}
+        self.pending.add(metrics)
+        self.progress.note({"train/updates": self.learner.updates,
+                            "train/model_loss_mean": to_scalar(metrics.get("train/model_loss_mean"))})
         name = self.learner.diverged()
         if name:
             path = self.save()
@@ -177,12 +194,17 @@ class Trainer:
             self.videos.wanted = True
 
     def _log_if_due(self) -> None:
-        if self.clocks["log"](self.step):
+        if self.clocks["log"](self.step) or self.log_timer():
+            self.log_timer.restart()
             self._log()
 
     def _save_if_due(self) -> None:
-        if self.clocks["save"](self.step):
+        if self.clocks["save"](self.step) or self.save_timer():
+            self.save_timer.restart()
             self.save()
+
+    def _show_progress(self) -> None:
+        self.progress.update(self.step)
 
     def _log(self, report: bool = False) -> None:
         """Logs the metrics since the last call; agent reports when due (or `report`)."""
