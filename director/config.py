@@ -12,6 +12,9 @@ removed, dropped if they hold the only value they could have.
 
 `config.tracked()` is a copy that records which values are read (`.reads`),
 so a test can tell which keys a code path uses.
+
+(Longer than most files: reading, merging, upgrading, typing and range-checking a config are one
+promise, that a config which reaches the agent is valid, and they share the key paths and the errors.)
 """
 
 from __future__ import annotations

@@ -28,10 +28,7 @@ run does not replay the episodes of its start.
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import signal
 import time
-import traceback
 from collections.abc import Callable
 from typing import Any
 
@@ -39,169 +36,13 @@ import gymnasium as gym
 import numpy as np
 
 from director.console import say
-from director.envs import EnvError
 from director.finite import nonfinite_keys
+from director.run.env_worker import EnvCrashed, EnvFailed, LocalEnv, NonFiniteObservation, ProcessEnv, Transition
 from director.spaces import ActionSpace
 
-Transition = dict[str, Any]
+__all__ = ["ActionSpace", "Driver", "EnvCrashed", "EnvFailed", "NonFiniteObservation", "Transition"]
 HEALTHY_STEPS = 1000  # an env that ran this many steps, or finished an episode, has its failures forgiven
 Policy = Callable[[dict[str, np.ndarray], Any], tuple[np.ndarray, Any]]
-
-
-def observation(obs: dict, reward: float, first: bool, last: bool, terminal: bool,
-                info: dict | None = None) -> Transition:
-    """A Gymnasium step result as a transition dict (without the action)."""
-    out = {key: np.asarray(value) for key, value in obs.items()}
-    out["reward"] = np.float32(reward)
-    out["is_first"] = np.bool_(first)
-    out["is_last"] = np.bool_(last)
-    out["is_terminal"] = np.bool_(terminal)
-    for key, value in (info or {}).items():
-        if key.startswith("log_"):
-            out[key] = np.float32(value)
-    return out
-
-
-class EnvRunner:
-    """One env in this process, speaking in transitions."""
-
-    def __init__(self, make: Callable[[], gym.Env], seed: int | None):
-        self.env = make()
-        self.seed = seed
-
-    def reset(self, seed: int | None = None) -> Transition:
-        """Starts an episode; `seed` (or the seed given at construction, once) reseeds the env."""
-        obs, info = self.env.reset(seed=self.seed if seed is None else seed)
-        self.seed = None  # later resets continue the env's own RNG stream
-        return observation(obs, 0.0, True, False, False, info)
-
-    def step(self, action: Any) -> Transition:
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return observation(obs, reward, False, terminated or truncated, terminated, info)
-
-    def close(self) -> None:
-        self.env.close()
-
-
-def _worker(conn, make, seed):
-    # Ctrl-C reaches the whole process group; the parent decides when its workers stop.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        try:
-            runner = EnvRunner(make, seed)
-        except EnvError as error:  # a bad task or a missing package: the parent re-raises it as it is
-            conn.send(("env_error", str(error)))
-            return
-        conn.send(("ready", (runner.env.observation_space, runner.env.action_space)))
-        while True:
-            command, payload = conn.recv()
-            if command == "close":
-                runner.close()
-                break
-            result = runner.reset(payload) if command == "reset" else runner.step(payload)
-            conn.send(("ok", result))
-    except (KeyboardInterrupt, EOFError):
-        pass
-    except Exception:  # the parent restarts us and reports this text
-        try:
-            conn.send(("error", traceback.format_exc()))
-        except (BrokenPipeError, OSError):
-            pass
-    finally:
-        conn.close()
-
-
-class EnvCrashed(RuntimeError):
-    """One env worker crashed, hung or broke its pipe (the driver restarts it)."""
-
-
-class EnvFailed(RuntimeError):
-    """An env crashed and cannot be restarted, or failed `max_failures` times in a row."""
-
-
-class NonFiniteObservation(RuntimeError):
-    """An env returned a NaN or inf (the driver drops the episode and resets the env)."""
-
-
-class ProcessEnv:
-    """One env in a worker process; `send` then `receive` for overlap across envs."""
-
-    def __init__(self, make: Callable[[], gym.Env], seed: int | None, timeout: float, context: str):
-        ctx = mp.get_context(context)
-        self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker, args=(child, make, seed), daemon=True)
-        self.process.start()
-        child.close()
-        self.timeout = timeout
-        try:
-            _, spaces = self._receive(timeout=max(timeout, 120.0))
-        except BaseException:
-            self.kill()  # a worker that did not start is not left running
-            raise
-        self.observation_space, self.action_space = spaces
-
-    def send(self, command: str, payload: Any = None) -> None:
-        try:
-            self.conn.send((command, payload))
-        except (BrokenPipeError, OSError) as error:
-            raise EnvCrashed(f"env worker pipe broke: {error}") from None
-
-    def receive(self) -> Transition:
-        return self._receive(self.timeout)[1]
-
-    def _receive(self, timeout: float):
-        try:
-            if not self.conn.poll(timeout):
-                raise EnvCrashed(f"env worker did not answer within {timeout:.0f} s")
-            status, payload = self.conn.recv()
-        except (EOFError, OSError, BrokenPipeError):
-            raise EnvCrashed(f"env worker died (exit code {self.process.exitcode})") from None
-        if status == "error":
-            raise EnvCrashed(f"env worker raised:\n{payload}")
-        if status == "env_error":
-            self.process.join(timeout=5)
-            raise EnvError(payload)
-        return status, payload
-
-    def close(self) -> None:
-        try:
-            self.conn.send(("close", None))
-        except (BrokenPipeError, OSError):
-            pass
-        self.process.join(timeout=5)
-        self.kill()
-
-    def kill(self) -> None:
-        """Ends the worker at once (a crashed or hung one will not answer `close`)."""
-        if self.process.is_alive():
-            self.process.kill()
-        self.process.join(timeout=5)
-        self.conn.close()
-
-
-class LocalEnv:
-    """EnvRunner with the ProcessEnv send/receive interface."""
-
-    def __init__(self, make: Callable[[], gym.Env], seed: int | None):
-        self.runner = EnvRunner(make, seed)
-        self.observation_space = self.runner.env.observation_space
-        self.action_space = self.runner.env.action_space
-        self._result: Transition | None = None
-
-    def send(self, command: str, payload: Any = None) -> None:
-        try:
-            self._result = self.runner.reset(payload) if command == "reset" else self.runner.step(payload)
-        except Exception as error:  # the env's own failure; the driver decides what happens next
-            raise EnvCrashed(f"env raised {type(error).__name__}: {error}") from error
-
-    def receive(self) -> Transition:
-        result, self._result = self._result, None
-        return result
-
-    def close(self) -> None:
-        self.runner.close()
-
-    kill = close
 
 
 class Driver:
