@@ -1,0 +1,133 @@
+"""What a trained Pin Pad agent's networks make of its own replay (a diagnosis for docs/results.md).
+
+    python docs/results/pinpad_probe.py LOGDIR [--checkpoint FILE] [--episodes 4] [--out strip.png]
+
+Loads the agent of LOGDIR (its newest checkpoint) and two groups of replay episodes: the first ones
+(written by the random prefill) and the latest ones (written by the agent). For each group it encodes
+`--episodes` episodes with the world model (posterior states) and prints:
+
+- the reward head's mean prediction where a reward was given, and where it was not, split by the pad the
+  player stands on (does the model tie the +10 to the sequence or to a pad?);
+- for Director, the goal autoencoder's reconstruction error of those states (the exploration reward of
+  eq. 6; high = states the autoencoder has not learned) and how many of the 8x8 codes its encoder uses;
+- with `--out`, a PNG: rows of frames, their decoded posterior, and the decoded goal-autoencoder
+  reconstruction, for evenly spaced steps of one episode of each group.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+
+import numpy as np
+import torch
+
+import director
+from director.envs.pinpad import LAYOUTS
+
+try:  # the same folder's script: which pad the player stands on, read from the frames
+    from pinpad_visits import pad_under_player
+except ImportError:  # run from elsewhere
+    import sys
+    sys.path.insert(0, str(pathlib.Path(__file__).parent))
+    from pinpad_visits import pad_under_player
+
+
+def load_episodes(logdir: pathlib.Path, first: bool, count: int) -> list[dict[str, np.ndarray]]:
+    files = sorted((logdir / "replay").glob("*.npz"))
+    chosen = files[:count] if first else files[-count:]
+    return [dict(np.load(f)) for f in chosen]
+
+
+@torch.no_grad()
+def posterior(agent, episode: dict[str, np.ndarray], chunk: int = 250) -> dict[str, torch.Tensor]:
+    """Posterior states [T, ...] of one episode, observed in chunks that carry the state over."""
+    data = agent.preprocess({k: v[None] for k, v in episode.items() if not k.startswith("log_")})
+    wm, state, parts = agent.wm, None, []
+    embed = wm.encoder(data)
+    for start in range(0, embed.shape[1], chunk):
+        window = slice(start, start + chunk)
+        post, _ = wm.rssm.observe(embed[:, window], data["action"][:, window], data["is_first"][:, window], state)
+        state = {k: v[:, -1] for k, v in post.items()}
+        parts.append(post)
+    return {k: torch.cat([p[k] for p in parts], 1)[0] for k in parts[0]}
+
+
+@torch.no_grad()
+def probe(agent, episodes: list[dict[str, np.ndarray]], pads) -> dict[str, float]:
+    out: dict[str, list] = {"reward_pred_rewarded": [], "reward_pred_unrewarded_on_pad": {},
+                            "goal_rec_error": [], "codes": []}
+    for episode in episodes:
+        post = posterior(agent, episode)
+        feat = agent.wm.rssm.features(post)
+        predicted = agent.wm.heads["reward"](feat).mean.float().numpy()
+        reward = episode["reward"]
+        on_pad = pad_under_player(episode["image"], pads)
+        out["reward_pred_rewarded"] += list(predicted[reward > 0])
+        for label in range(len(pads) + 1):
+            mask = (reward == 0) & (on_pad == label)
+            out["reward_pred_unrewarded_on_pad"].setdefault(label, []).extend(predicted[mask])
+        if hasattr(agent, "goal_ae"):
+            deter = post["deter"].float()
+            out["goal_rec_error"] += list(agent.goal_ae.expl_reward(deter).numpy())
+            out["codes"].append(agent.goal_ae.encode(deter).mode().argmax(-1).numpy())  # [T, 8]
+    summary = {"rewarded steps": len(out["reward_pred_rewarded"]),
+               "reward head where rewarded": float(np.mean(out["reward_pred_rewarded"] or [np.nan]))}
+    for label, values in out["reward_pred_unrewarded_on_pad"].items():
+        name = "off the pads" if label == 0 else f"on pad {label}"
+        summary[f"reward head where not rewarded, {name}"] = float(np.mean(values or [np.nan]))
+    if out["goal_rec_error"]:
+        codes = np.concatenate(out["codes"])
+        summary["goal autoencoder reconstruction error"] = float(np.mean(out["goal_rec_error"]))
+        summary["distinct codes (of 8 latents x 8 classes, per latent, mean)"] = float(
+            np.mean([len(np.unique(codes[:, i])) for i in range(codes.shape[1])]))
+    return summary
+
+
+@torch.no_grad()
+def strip(agent, episode: dict[str, np.ndarray], frames: int = 8) -> np.ndarray:
+    """[3·64, frames·64, 3] uint8: env frames, decoded posteriors, decoded goal-autoencoder reconstructions."""
+    post = posterior(agent, episode)
+    picks = np.linspace(0, len(episode["image"]) - 1, frames).astype(int)
+    states = {k: v[picks] for k, v in post.items()}
+    decoded = agent.wm.decode_image(states).float().numpy()
+    rows = [episode["image"][picks].astype(np.float32) / 255, decoded]
+    if hasattr(agent, "goal_ae"):
+        deter = states["deter"].float()
+        goal = agent.goal_ae.decode(agent.goal_ae.encode(deter).mode())
+        rows.append(agent.goal_image(goal).float().numpy())
+    image = np.concatenate([np.concatenate(list(row), axis=1) for row in rows], axis=0)
+    return (np.clip(image, 0, 1) * 255).astype(np.uint8)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("logdir", type=pathlib.Path)
+    parser.add_argument("--checkpoint", type=pathlib.Path)
+    parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--task", default=None, help="pinpad task (default: the run's)")
+    parser.add_argument("--out", type=pathlib.Path)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    trained = director.load(args.logdir, args.checkpoint, device="cpu")
+    agent = trained.agent
+    task = args.task or trained.config.task
+    pads = LAYOUTS[task.split("_", 1)[1]]
+    print(f"{args.logdir}: {trained.config.agent} at step {trained.step:,} ({trained.checkpoint.name})")
+    groups = {"random prefill (first episodes)": True, "latest episodes": False}
+    rows = []
+    for name, first in groups.items():
+        episodes = load_episodes(args.logdir, first, args.episodes)
+        print(f"== {name}: {len(episodes)} episodes")
+        for key, value in probe(agent, episodes, pads).items():
+            print(f"   {key}: {value:.4g}")
+        rows.append(strip(agent, episodes[0]))
+    if args.out:
+        import imageio.v3 as iio
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        iio.imwrite(args.out, np.concatenate(rows, axis=0))
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
