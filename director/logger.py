@@ -7,9 +7,9 @@ uint8 or float in [0, 1]) go to TensorBoard as animated GIFs and to
 `logdir/images/<name>_<step>.png`.
 `metrics.jsonl` holds one JSON object per call: `step` plus the scalar names
 and values (non-finite values as null). Each record is appended whole or not at
-all; `Logger.resume(step)` drops the records after a checkpoint's step and tells
-TensorBoard to hide its events after it, so a resumed run neither repeats nor
-skips steps. `metrics.csv` has a column per metric (the file is rewritten when a new metric
+all; `Logger.resume(step)` drops the records and TensorBoard events after a
+checkpoint's step, so a resumed run neither repeats nor skips steps, and
+continues the run's one event file. `metrics.csv` has a column per metric (the file is rewritten when a new metric
 appears) and an empty cell where a record lacks one.
 """
 
@@ -22,7 +22,6 @@ import json
 import math
 import pathlib
 import sys
-import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -218,81 +217,54 @@ OUTPUTS = ("terminal", "jsonl", "tensorboard", "csv", "wandb")
 
 
 class TensorBoardOutput:
-    """TensorBoard event files; any OSError of the event writer (a full disk) is a StorageError.
+    """TensorBoard events, in one event file per run across resumes (director/event_file.py).
 
-    The event file is created at the first write, so an output that never writes leaves no file.
+    Every call ends with a flush; any OSError of a write (a full disk) is a StorageError. The event
+    file is created at the first write, so an output that never writes leaves no file.
     """
 
-    def __init__(self, logdir: pathlib.Path, purge_step: int | None = None):
-        self.logdir, self.purge_step = logdir, purge_step
-        self._writer = None
-
-    @property
-    def writer(self):
-        if self._writer is None:
-            from torch.utils.tensorboard import SummaryWriter
-            _quiet_event_writer_threads()
-            with self._storage():
-                self._writer = SummaryWriter(str(self.logdir), max_queue=1000, flush_secs=30,
-                                             purge_step=self.purge_step)
-        return self._writer
+    def __init__(self, logdir: pathlib.Path):
+        from director.event_file import EventFile  # TensorBoard's modules load only when this output is used
+        self.logdir = logdir
+        self.events = EventFile(logdir)
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
-        with self._storage():
-            for key, value in scalars.items():
-                if math.isfinite(value):
-                    self.writer.add_scalar(key, value, step)
+        finite = {key: value for key, value in scalars.items() if math.isfinite(value)}
+        if finite:
+            with self._storage():
+                self.events.add_scalars(step, finite)
+                self.events.flush()
 
     def video(self, step: int, name: str, frames: np.ndarray, fps: int = 20) -> None:
-        # add_video needs moviepy 1.x and silently writes nothing with 2.x, so
-        # the GIF summary is built here (TensorBoard shows it in the Images tab).
-        from tensorboard.compat.proto.summary_pb2 import Summary
+        """An animated GIF, which TensorBoard shows in its Images tab."""
         frames = to_uint8(frames)
-        image = Summary.Image(height=frames.shape[1], width=frames.shape[2], colorspace=3,
-                              encoded_image_string=encode_gif(frames, fps))
         with self._storage():
-            self.writer._get_file_writer().add_summary(
-                Summary(value=[Summary.Value(tag=name, image=image)]), step)
+            self.events.add_image(step, name, encode_gif(frames, fps), frames.shape[1:])
+            self.events.flush()
 
     def image(self, step: int, name: str, image: np.ndarray) -> None:
+        image = to_uint8(image)
         with self._storage():
-            self.writer.add_image(name, to_uint8(image), step, dataformats="HWC")
+            self.events.add_image(step, name, encode_png(image), image.shape)
+            self.events.flush()
+
+    def cut_after(self, step: int) -> None:
+        """Removes the events after `step` (resuming from a checkpoint at `step`)."""
+        with self._storage():
+            self.events.cut_after(step)
 
     def flush(self) -> None:
-        if self._writer is not None:
-            with self._storage():
-                self._writer.flush()
+        with self._storage():
+            self.events.flush()
 
-    def close(self) -> None:
-        if self._writer is not None:
-            with self._storage():
-                self._writer.close()
+    close = flush
 
     @contextlib.contextmanager
     def _storage(self):
         try:
             yield
-        except OSError as error:
+        except OSError as error:  # also a StorageError of append_bytes: named for the output
             raise storage_error(error, f"cannot write TensorBoard events to {self.logdir}") from error
-
-
-def _quiet_event_writer_threads() -> None:
-    """Keeps the traceback of TensorBoard's writer thread off stderr when a write fails (once per process).
-
-    The thread stores its error, which the writer raises again in the calling thread, where
-    `TensorBoardOutput` turns it into a StorageError; the thread's own traceback is noise.
-    """
-    from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
-    previous = threading.excepthook
-    if getattr(previous, "quiet_event_writers", False):
-        return
-
-    def hook(args):
-        if isinstance(args.thread, _AsyncWriterThread) and isinstance(args.exc_value, OSError):
-            return
-        previous(args)
-    hook.quiet_event_writers = True
-    threading.excepthook = hook
 
 
 class Logger:
@@ -343,17 +315,13 @@ class Logger:
                 output(step, scalars)
 
     def resume(self, step: int) -> int:
-        """Continues a run from a checkpoint at `step`: drops later metric records; returns how many.
-
-        TensorBoard gets a new event file whose `purge_step` hides the old events after `step`
-        (not needed for a fresh run: step 0 and no records).
-        """
+        """Continues a run from a checkpoint at `step`: drops the later metric records (returns how many)
+        and TensorBoard events; the run's event file then continues."""
         dropped = self.jsonl.truncate_after(step)
         if self.csv:
             self.csv.truncate_after(step)
-        if self.tensorboard and (step > 0 or dropped):
-            self.tensorboard.close()
-            self.tensorboard = TensorBoardOutput(self.logdir, purge_step=step + 1)
+        if self.tensorboard:
+            self.tensorboard.cut_after(step)
         return dropped
 
     def video(self, step: int, name: str, frames: np.ndarray) -> None:

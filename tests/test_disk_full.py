@@ -58,23 +58,20 @@ def test_tensorboard_on_a_full_tmpfs_raises_a_storage_error_and_no_thread_traceb
 
 
 def test_tensorboard_writes_that_raise_enospc_are_storage_errors(tmp_path, monkeypatch):
-    from tensorboard.summary.writer import record_writer
-
+    from director import checkpoint as ckpt
     from director.checkpoint import StorageError
     from director.logger import Logger
     logger = Logger(tmp_path, terminal=False)
-    logger.log(0, {"a": 0.0})
-    logger.flush()  # the event file is open
+    logger.log(0, {"a": 0.0})  # the event file exists
 
-    def full(self, data):
+    def full(fd, data):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-    monkeypatch.setattr(record_writer.RecordWriter, "write", full)
+    monkeypatch.setattr(ckpt, "_write_all", full)
     message = f"cannot write TensorBoard events to {tmp_path}: the disk is full"
     with pytest.raises(StorageError, match=message):
-        logger.log(1, {"a": 1.0})  # queued: the writer thread fails in the background
-        logger.flush()
+        logger.tensorboard(1, {"a": 1.0})
     with pytest.raises(StorageError, match=message):
-        logger.close()
+        logger.close()  # the events that could not be written are still queued
     logger.close(quiet=True)  # while another error is reported, closing adds none
 
 

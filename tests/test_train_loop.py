@@ -49,6 +49,7 @@ def test_random_agent_run_writes_metrics_and_replay_and_resumes(tmp_path, capsys
     assert steps == sorted(set(steps)) and steps[-1] == 500       # no step twice, continues to 500
     assert steps[len(first)] > 300
     assert len(list((logdir / "replay").glob("*.npz"))) > len(episodes)
+    assert len(list(logdir.glob("events.out.tfevents.*"))) == 1  # the resumed run continued the event file
 
 
 class RecordingAgent:
