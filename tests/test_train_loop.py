@@ -90,11 +90,12 @@ class RecordingAgent:
         self.opt.steps = state["steps"]
 
 
-def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_every_steps(tmp_path):
+def recording_trainer(tmp_path, **overrides):
+    """A Trainer of a RecordingAgent on Pin Pad with 2 envs and episodes of 20 steps (21 transitions)."""
     config = cfg.build(["pinpad", "debug"], {
         "task": "pinpad_three", "device": "cpu", "env.length": 20, "batch_size": 2, "train.steps": 80,
         "train.train_fill": 30, "train.eval_fill": 20, "train.train_every": 10, "train.log_every": 25,
-        "train.save_every": 1000, "train.video_every": 1000, "train.pretrain": 2})
+        "train.save_every": 1000, "train.video_every": 1000, "train.pretrain": 2, **overrides})
     driver = build.make_driver(config)
     agent = RecordingAgent(driver.act_space)
     logger = Logger(tmp_path, terminal=False, tensorboard=False)
@@ -103,6 +104,12 @@ def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_
                       CheckpointDir(tmp_path / "checkpoints"), build.settings(config), EpisodeStats("^$", "^$", "^$"),
                       eval_replay=eval_replay)
     agent.trainer = trainer
+    return trainer, agent
+
+
+def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_every_steps(tmp_path):
+    trainer, agent = recording_trainer(tmp_path)
+    driver, eval_replay = trainer.driver, trainer.eval_replay
     trainer.run()
     driver.close()
     policy = [c for c in agent.calls if c[0] == "policy"]
@@ -125,6 +132,21 @@ def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_
     assert "report/value" in logged[2] and "eval/value" in logged[2] and "report/value" not in logged[1]
     assert [r["train/updates"] for r in logged] == [0, 0, 3, 6, 6]
     assert trainer.step == 80 and trainer.logged_step == 80
+
+
+def test_the_first_goal_video_holds_a_whole_episode_of_the_agent(tmp_path):
+    # The video clock fires in the prefill, whose episodes end where the agent takes over (step 42): the
+    # episode recorded under the random agent is dropped, and the agent's first episode recorded whole.
+    trainer, agent = recording_trainer(tmp_path, **{"train.steps": 100})
+    videos = []
+    trainer.logger.video = lambda step, name, frames: videos.append((step, name, frames))
+    trainer.run()
+    trainer.driver.close()
+    assert [(step, name) for step, name, _ in videos] == [
+        (84, "episode/policy_image"), (84, "episode/policy_image_with_goal")]
+    frames, with_goal = videos[0][2], videos[1][2]
+    assert frames.shape == (21, 64, 64, 3) and with_goal.shape == (21, 64, 128, 3)
+    assert (with_goal[:, :, :64] == frames).all() and (with_goal[:, :, 64:] == 255).all()  # frame | goal
 
 
 def test_cartpole_trains_with_auto_keys_after_a_clear_error_about_its_short_episodes(tmp_path, capsys):

@@ -97,6 +97,13 @@ class VideoRecorder:
         self.wanted = False
         self.frames: dict[str, list[np.ndarray]] | None = None
 
+    def new_agent(self) -> None:
+        """Another agent acts from now on (a new phase of the loop): the episode being recorded is dropped and
+        the next one recorded instead, so that a video shows every frame of one agent's episode (the frames
+        beside Director's goals start with the episode, not at the agent's first step within it)."""
+        if self.frames is not None:
+            self.frames, self.wanted = None, True
+
     def recording(self, obs: dict[str, np.ndarray]) -> bool:
         if obs["is_first"][0]:
             self.frames = defaultdict(list) if self.wanted else None

@@ -140,6 +140,7 @@ class Trainer:
     def _run(self, phase: Phase) -> None:
         self.phase = phase
         self.progress.phase(phase.name)
+        self.videos.new_agent()
 
         def act(obs, state):
             outputs, state = phase.agent.policy(obs, state, "train", video=self.videos.recording(obs))
