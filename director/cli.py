@@ -2,7 +2,7 @@
 
     director train [--configs a b] [--config my.yaml] [--key.sub value ...]   train (or resume) a run
     director eval  --logdir X [--episodes N] [--video]     evaluate a trained agent
-    director viz   --logdir X [Y ...] [--out FILE]         learning curves and goal strips
+    director viz   --logdir X [Y ...] [--normalize ...]    learning curves (IQM over seeds, tasks), goal strips
     director bench [--configs ...] [--agent A]             throughput of the train and policy steps
     director envs  [REGEX]                                 list tasks and their spaces
     director keys  [REGEX]                                 config keys with their defaults and meaning

@@ -1,6 +1,7 @@
 """`director viz`: learning curves of one or more runs and the latest goal report as pictures.
 
     director viz --logdir X [Y ...] [--metric episode/score] [--out FILE] [--bins N]
+                 [--normalize TASK=LOW:HIGH ... | FILE]
 
 Curves: the metric's values from each run's `metrics.jsonl` against the env
 step, written as PNG and SVG (`FILE` with both suffixes; default
@@ -10,6 +11,12 @@ runs with a 95% percentile-bootstrap confidence band, after averaging each run
 within the bins of a common step grid; a group of one run is drawn as its raw
 values (with markers when it has one or two points). Legends name the config
 values that differ between groups, task and agent first.
+
+Runs of several tasks get a panel per task. `--normalize` maps each task's
+values to (value - LOW) / (HIGH - LOW) and adds an aggregate panel: per method
+(the values of the keys that differ between the runs of one task), the IQM over
+the normalised values of every run of every task, with a stratified bootstrap
+interval (director/aggregate.py).
 
 Acting strip: the latest episode video with goals (`episode_policy_image_with_goal`,
 frames [T, H, 2W, C] = env frame | decoded goal) becomes `X/viz/acting_goals.png`:
@@ -37,7 +44,8 @@ import sys
 import numpy as np
 
 from director import checkpoint as ckpt
-from director.config import load_yaml
+from director.aggregate import Curve, binned_iqm_ci
+from director.config import ConfigError, load_yaml
 from director.logger import encode_png, read_metrics
 
 GROUP_IGNORES = ("seed", "logdir")  # config keys in which runs of one group may differ
@@ -98,65 +106,28 @@ def group_runs(runs: list[Run]) -> list[list[Run]]:
     return [members for _, members in groups]
 
 
-def bin_runs(curves: list[tuple[np.ndarray, np.ndarray]], bins: int) -> tuple[np.ndarray, np.ndarray]:
-    """(bin centres [bins], each run's mean within each bin [runs, bins], NaN where it has no value).
-
-    The bins split [0, largest step of all runs] evenly; a bin includes its left edge, the last one
-    also its right edge.
-    """
-    top = max((steps.max() for steps, _ in curves if len(steps)), default=0.0)
-    edges = np.linspace(0.0, max(top, 1.0), bins + 1)
-    per_run = np.full((len(curves), bins), np.nan)
-    for row, (steps, values) in enumerate(curves):
-        index = np.clip(np.searchsorted(edges, steps, side="right") - 1, 0, bins - 1)
-        sums = np.bincount(index, values, minlength=bins)
-        counts = np.bincount(index, minlength=bins)
-        per_run[row, counts > 0] = sums[counts > 0] / counts[counts > 0]
-    return (edges[:-1] + edges[1:]) / 2, per_run
+def differing_keys(configs: list[dict]) -> list[str]:
+    """The config keys (but seed and logdir) whose values differ between `configs`, task and agent first."""
+    keys = sorted({k for c in configs for k in c if k not in GROUP_IGNORES},
+                  key=lambda k: (k not in ("task", "agent"), k != "task", k))
+    return [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]
 
 
-def iqm(values: np.ndarray, axis: int = -1) -> np.ndarray:
-    """Interquartile mean: the mean after cutting floor(n/4) of the smallest and of the largest values."""
-    values = np.sort(values, axis=axis)
-    n = values.shape[axis]
-    cut = n // 4
-    return np.take(values, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
-
-
-def binned_iqm_ci(curves: list[tuple[np.ndarray, np.ndarray]], bins: int, level: float = 0.95,
-                  reps: int = 2000, seed: int = 0):
-    """Interquartile mean over runs per bin, with a percentile bootstrap confidence interval over runs.
-
-    Returns (centres [bins], IQM [bins], low [bins], high [bins], n [bins]); the IQM is NaN where no
-    run has a value, the interval where fewer than 2 do. The bootstrap resamples the runs with a value
-    in the bin `reps` times with replacement (`seed` fixes it), as rliable does for seeds.
-    """
-    centres, per_run = bin_runs(curves, bins)
-    rng = np.random.default_rng(seed)
-    middle, low, high = (np.full(bins, np.nan) for _ in range(3))
-    n = np.sum(~np.isnan(per_run), axis=0)
-    for j in np.flatnonzero(n):
-        values = per_run[~np.isnan(per_run[:, j]), j]
-        middle[j] = iqm(values)
-        if len(values) > 1:
-            resampled = iqm(values[rng.integers(0, len(values), (reps, len(values)))])
-            low[j], high[j] = np.quantile(resampled, [(1 - level) / 2, (1 + level) / 2])
-    return centres, middle, low, high, n
+def describe(config: dict, keys: list[str]) -> str:
+    """'key=value, ...' of `keys` (at most 4 named)."""
+    label = ", ".join(f"{k}={config.get(k)}" for k in keys[:4])
+    return label + (f", +{len(keys) - 4} more" if len(keys) > 4 else "")
 
 
 def group_labels(groups: list[list[Run]]) -> list[str]:
     """A legend label per group: the config values that tell the groups apart (task and agent first), else the
     run names (also for runs without a config.yaml)."""
     configs = [g[0].config or {} for g in groups]
-    known = [c for c in configs if c]  # runs without a config.yaml are named, not compared
-    keys = sorted({k for c in known for k in c if k not in GROUP_IGNORES},
-                  key=lambda k: (k not in ("task", "agent"), k != "task", k))
-    differing = [k for k in keys if len({repr(c.get(k)) for c in known}) > 1]
+    differing = differing_keys([c for c in configs if c])  # runs without a config.yaml are named, not compared
     labels = []
     for group, config in zip(groups, configs):
         if differing and group[0].config is not None:
-            label = ", ".join(f"{k}={config.get(k)}" for k in differing[:4])
-            label += f", +{len(differing) - 4} more" if len(differing) > 4 else ""
+            label = describe(config, differing)
         else:
             label = group[0].name if len(group) == 1 else " + ".join(r.name for r in group[:2])
         if len(group) > 1:
@@ -165,35 +136,175 @@ def group_labels(groups: list[list[Run]]) -> list[str]:
     return labels
 
 
-def plot_curves(runs: list[Run], metric: str, out: pathlib.Path, bins: int = 50) -> list[pathlib.Path]:
-    """Writes `out` as .png and .svg; returns both paths."""
-    import matplotlib
-    from matplotlib.figure import Figure  # no pyplot: no global figure state, Agg canvas
+def task_of(run: Run) -> str | None:
+    return (run.config or {}).get("task")
+
+
+def by_task(runs: list[Run]) -> dict[str | None, list[Run]]:
+    """{task: its runs} in order of first appearance; None holds the runs without a config.yaml."""
+    tasks: dict[str | None, list[Run]] = {}
+    for run in runs:
+        tasks.setdefault(task_of(run), []).append(run)
+    return tasks
+
+
+def method_keys(runs: list[Run]) -> list[str]:
+    """The config keys that tell the compared methods apart: those that differ between the groups of one task.
+
+    Keys that differ only from task to task (the task, a suite's settings) do not make another method.
+    """
+    keys: set[str] = set()
+    for task, task_runs in by_task(runs).items():
+        if task is not None:
+            keys.update(differing_keys([g[0].config for g in group_runs(task_runs)]))
+    return differing_keys([{k: (run.config or {}).get(k) for k in keys} for run in runs])
+
+
+def methods(runs: list[Run]) -> list[tuple[str, list[Run]]]:
+    """(label, runs) per method (the values of `method_keys`) over the runs with a config.yaml."""
+    keys = method_keys(runs)
+    found: dict[str, list[Run]] = {}
+    for run in runs:
+        if run.config is not None:
+            label = describe(run.config, keys) if keys else f"agent={run.config.get('agent')}"
+            found.setdefault(label, []).append(run)
+    return list(found.items())
+
+
+class NormalizeError(ValueError):
+    """A --normalize item that is not TASK=LOW:HIGH or a YAML file of them, or a plotted task without one."""
+
+
+def parse_normalize(specs: list[str]) -> dict[str, tuple[float, float]]:
+    """{task: (low, high)} from `TASK=LOW:HIGH` items and YAML files mapping each task to [low, high]."""
+    ranges: dict[str, tuple[float, float]] = {}
+    for spec in specs:
+        if "=" in spec:
+            task, _, bounds = spec.partition("=")
+            items = {task: bounds.split(":")}
+        else:
+            path = pathlib.Path(spec)
+            if not path.is_file():
+                raise NormalizeError(f"--normalize {spec}: neither TASK=LOW:HIGH nor a YAML file")
+            try:
+                items = load_yaml(path)
+            except ConfigError as error:
+                raise NormalizeError(f"--normalize {spec}: {error} (it maps each task to [LOW, HIGH])") from None
+        for task, bounds in items.items():
+            try:
+                low, high = (float(b) for b in bounds)
+            except (TypeError, ValueError):
+                raise NormalizeError(f"--normalize: {task} needs two numbers LOW:HIGH, not {bounds!r}") from None
+            if not (np.isfinite(low) and np.isfinite(high)) or low == high:
+                raise NormalizeError(f"--normalize: {task} needs finite LOW and HIGH that differ, not {low}:{high}")
+            ranges[str(task)] = (low, high)
+    return ranges
+
+
+def normalized(runs: list[Run], metric: str, ranges: dict[str, tuple[float, float]]) -> dict[int, Curve]:
+    """{id(run): its curve of `metric` mapped to (value - low) / (high - low) of its task}; NormalizeError
+    naming a run whose task has no range."""
+    curves = {}
+    for run in runs:
+        task = task_of(run)
+        if task is None:
+            raise NormalizeError(f"--normalize: {run.logdir} has no config.yaml, so its task is unknown")
+        if task not in ranges:
+            raise NormalizeError(f"--normalize gives no LOW:HIGH for {task}, the task of {run.logdir}")
+        steps, values = run.curve(metric)
+        low, high = ranges[task]
+        curves[id(run)] = (steps, (values - low) / (high - low))
+    return curves
+
+
+def draw_band(axes, curves: list[Curve], bins: int, color: str, label: str, tasks: list | None = None):
+    """The IQM line and its interval band; returns (centres, IQM, low, high) of the bins with a value."""
+    centres, middle, low, high, _ = binned_iqm_ci(curves, bins, tasks)
+    keep = ~np.isnan(middle)  # bins without a value are bridged, not drawn as gaps
+    centres, middle = centres[keep], middle[keep]
+    low, high = np.where(np.isnan(low[keep]), middle, low[keep]), np.where(np.isnan(high[keep]), middle, high[keep])
+    axes.plot(centres, middle, color=color, label=label, linewidth=1.5, marker="o" if len(centres) < 3 else None)
+    axes.fill_between(centres, low, high, color=color, alpha=0.25, linewidth=0)
+    return centres, middle, low, high
+
+
+def draw_groups(axes, runs: list[Run], curves: dict[int, Curve], bins: int, colors: dict[str, str],
+                keys: list[str]) -> None:
+    """One line per group of `runs`: the IQM over its seeds with a band, or a single run's raw values."""
     groups = group_runs(runs)
-    figure = Figure(figsize=(7, 4.2), layout="constrained")
-    axes = figure.add_subplot()
-    for index, (group, label) in enumerate(zip(groups, group_labels(groups))):
-        color = f"C{index % 10}"
-        curves = [run.curve(metric) for run in group]
+    for group, label in zip(groups, group_labels(groups)):
+        color = colors.setdefault(color_key(group[0], keys), f"C{len(colors) % 10}")
         if len(group) == 1:
-            steps, values = curves[0]
+            steps, values = curves[id(group[0])]
             axes.plot(steps, values, color=color, label=label, linewidth=1.2,
                       marker="o" if len(steps) < 3 else None)  # a single point is a marker, not an invisible line
-            continue
-        centres, middle, low, high, n = binned_iqm_ci(curves, bins)
-        keep = n > 0  # bins without a value are bridged, not drawn as gaps
-        centres, middle = centres[keep], middle[keep]
-        low, high = np.where(np.isnan(low[keep]), middle, low[keep]), np.where(np.isnan(high[keep]), middle, high[keep])
-        axes.plot(centres, middle, color=color, label=label, linewidth=1.5, marker="o" if len(centres) < 3 else None)
-        axes.fill_between(centres, low, high, color=color, alpha=0.25, linewidth=0)
-    axes.set_xlabel("env step")
-    axes.set_ylabel(metric)
-    axes.grid(alpha=0.3)
-    axes.legend(loc="best", fontsize="small")
-    if any(len(g) > 1 for g in groups):
-        axes.set_title("interquartile mean over seeds, 95% bootstrap confidence interval", fontsize="small")
+        else:
+            draw_band(axes, [curves[id(run)] for run in group], bins, color, label)
+
+
+def color_key(run: Run, keys: list[str]) -> str:
+    """What keeps a method's colour in every panel: its values of the method `keys`, or the run's name
+    without a config."""
+    return run.name if run.config is None else repr([run.config.get(k) for k in keys])
+
+
+def plot_curves(runs: list[Run], metric: str, out: pathlib.Path, bins: int = 50,
+                normalize: dict[str, tuple[float, float]] | None = None) -> list[pathlib.Path]:
+    """Writes `out` as .png and .svg; returns both paths.
+
+    Runs of one task share one plot. Runs of several tasks get a panel per task, and with `normalize`
+    ({task: (low, high)}) an aggregate panel: per method, the IQM over the normalised values of every run
+    of every task, with a stratified bootstrap interval (director/aggregate.py).
+    """
+    from matplotlib.figure import Figure  # no pyplot: no global figure state, Agg canvas
+    curves = normalized(runs, metric, normalize) if normalize else {id(run): run.curve(metric) for run in runs}
+    ylabel = f"normalised {metric}" if normalize else metric
+    tasks = by_task(runs)
+    several = len([task for task in tasks if task is not None]) > 1
+    keys = method_keys(runs)
+    colors: dict[str, str] = {}
+    panels = len(tasks) + bool(normalize) if several else 1
+    cols = min(panels, 3)
+    rows = -(-panels // cols)
+    figure = Figure(figsize=(7, 4.2) if panels == 1 else (5 * cols, 3.6 * rows), layout="constrained")
+    grid = [figure.add_subplot(rows, cols, i + 1) for i in range(panels)]
+    if panels == 1:
+        draw_groups(grid[0], runs, curves, bins, colors, keys)
+    else:
+        for axes, (task, task_runs) in zip(grid, tasks.items()):
+            draw_groups(axes, task_runs, curves, bins, colors, keys)
+            axes.set_title(f"task={task}" if task is not None else "runs without config.yaml", fontsize="small")
+    if panels > len(tasks):
+        axes = grid[-1]
+        for label, members in methods(runs):
+            color = colors.setdefault(color_key(members[0], keys), f"C{len(colors) % 10}")
+            member_tasks = [task_of(run) for run in members]
+            label += f" ({len(set(member_tasks))} tasks, {len(members)} runs)"
+            centres, middle, low, high = draw_band(axes, [curves[id(run)] for run in members], bins, color, label,
+                                                   member_tasks)
+            if len(centres):
+                print(f"[viz] aggregate {ylabel} of {label} near step {centres[-1]:,.0f}: IQM {middle[-1]:.3g}, "
+                      f"95% interval [{low[-1]:.3g}, {high[-1]:.3g}]")
+        axes.set_title("aggregate over tasks and seeds", fontsize="small")
+    elif several:
+        print(f"[viz] the runs span {len(tasks)} tasks: --normalize TASK=LOW:HIGH ... (or a YAML file) adds "
+              f"their aggregate, the interquartile mean over tasks and seeds")
+    for axes in grid:
+        axes.set_xlabel("env step")
+        axes.set_ylabel(ylabel)
+        axes.grid(alpha=0.3)
+        axes.legend(loc="best", fontsize="small")
+    if panels > 1 or any(len(g) > 1 for g in group_runs(runs)):
+        figure.suptitle("interquartile mean over seeds" + (" (and tasks)" if panels > len(tasks) else "")
+                        + ", 95% bootstrap confidence interval", fontsize="small")
+    return save_figure(figure, out)
+
+
+def save_figure(figure, out: pathlib.Path) -> list[pathlib.Path]:
+    """`out` as .png and .svg (SVG text stays text); returns both paths."""
+    import matplotlib
     paths = []
-    with matplotlib.rc_context({"svg.fonttype": "none"}):  # SVG keeps its text as text
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
         for suffix in (".png", ".svg"):
             buffer = io.BytesIO()
             figure.savefig(buffer, format=suffix[1:], dpi=150)
@@ -292,12 +403,28 @@ def write_acting_strip(run: Run, out_dir: pathlib.Path, segments: int = 8) -> pa
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="director viz", description="Learning curves and goal strips.")
+    parser = argparse.ArgumentParser(
+        prog="director viz", description="Learning curves and goal strips.",
+        formatter_class=argparse.RawDescriptionHelpFormatter, epilog="""\
+Runs whose configs differ only in seed and logdir form one line: the interquartile
+mean (IQM, the mean of the middle half) over the seeds, with a 95% bootstrap
+confidence band. Runs of several tasks get one panel per task; with --normalize,
+also an aggregate panel: per method, the IQM over the normalised scores of every
+run of every task, with a stratified bootstrap band (each task's runs resampled),
+as rliable computes it. A method is a set of values of the keys that differ
+between runs of the same task.
+
+  director viz --logdir runs/* --normalize pinpad_three=0:30 pinpad_four=0:20
+  director viz --logdir runs/* --normalize ranges.yaml   # {task: [low, high]}
+""")
     parser.add_argument("--logdir", nargs="+", required=True, type=pathlib.Path, help="one or more runs")
     parser.add_argument("--metric", default="episode/score", help="metric to plot (default episode/score)")
     parser.add_argument("--out", type=pathlib.Path, default=None,
                         help="curve file; written as .png and .svg (default <first logdir>/viz/<metric>.png)")
     parser.add_argument("--bins", type=int, default=50, help="step bins for the mean over seeds (default 50)")
+    parser.add_argument("--normalize", nargs="+", default=[], metavar="TASK=LOW:HIGH|FILE",
+                        help="plot (value - LOW) / (HIGH - LOW) per task, and aggregate tasks; FILE: YAML "
+                             "mapping each task to [LOW, HIGH] (e.g. random and human scores)")
     parser.add_argument("--rollout-frames", type=int, default=4, help="rollout frames per goal strip row")
     parser.add_argument("--segments", type=int, default=8, help="goal periods in the acting strip")
     args = parser.parse_args(argv)
@@ -321,11 +448,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if with_metric:
             out = args.out or args.logdir[0] / "viz" / (re.sub(r"[^\w-]+", "_", args.metric) + ".png")
-            for path in plot_curves(with_metric, args.metric, out, args.bins):
+            for path in plot_curves(with_metric, args.metric, out, args.bins, parse_normalize(args.normalize)):
                 print(f"[viz] {path}")
         for run in runs:
             write_goal_strips(run, run.logdir / "viz", args.rollout_frames)
             write_acting_strip(run, run.logdir / "viz", args.segments)
+    except NormalizeError as error:  # before any file is written
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     except ckpt.StorageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

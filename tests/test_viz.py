@@ -9,8 +9,9 @@ import pytest
 
 from director import cli
 from director import config as cfg
+from director.aggregate import binned_iqm_ci, iqm, iqm_interval
 from director.logger import write_mp4
-from director.viz import Run, binned_iqm_ci, goal_strip, group_labels, group_runs, iqm
+from director.viz import Run, goal_strip, group_labels, group_runs
 
 
 def test_binned_iqm_and_bootstrap_interval_against_hand_computation():
@@ -29,6 +30,20 @@ def test_binned_iqm_and_bootstrap_interval_against_hand_computation():
     assert iqm(np.arange(8.0)) == pytest.approx(3.5) and iqm(np.array([1.0, 2.0, 3.0, 1e9])) == pytest.approx(2.5)
     again = binned_iqm_ci([a, b, c, d], bins=3)
     np.testing.assert_array_equal(again[2], low)  # the bootstrap is seeded
+
+
+def test_the_iqm_over_tasks_pools_their_runs_and_resamples_within_each_task():
+    rng = np.random.default_rng(0)
+    # Pooled: 0, 1, 10 -> no cut at n = 3, mean 11/3. Stratified replicates keep task b's one run, so they are
+    # {0, 0, 10}, {0, 1, 10} or {1, 1, 10}: the interval runs from 10/3 to 4 (each end drawn a quarter of the
+    # time); resampling the pooled runs would also draw replicates without 10.
+    middle, low, high = iqm_interval([np.array([0.0, 1.0]), np.array([10.0])], rng)
+    assert middle == pytest.approx(11 / 3) and low == pytest.approx(10 / 3) and high == pytest.approx(4)
+    middle, low, high = iqm_interval([np.array([2.0]), np.array([4.0])], rng)
+    assert middle == 3 and np.isnan(low) and np.isnan(high)  # one run per task: nothing to resample
+    a, b = (np.array([0.0, 10]), np.array([1.0, 2])), (np.array([0.0]), np.array([5.0]))
+    _, middle, _, _, n = binned_iqm_ci([a, b], bins=2, tasks=["x", "y"])  # bin 1: task y has no value
+    assert middle[0] == pytest.approx(3) and np.isnan(middle[1]) and list(n) == [2, 1]
 
 
 def test_binned_iqm_marks_empty_bins():
@@ -80,10 +95,10 @@ def test_goal_strip_lays_out_start_goal_and_rollout_per_sample():
         goal_strip(synthetic_goal_video(), height=20, width=16)
 
 
-def fake_run(root, name, seed, agent, scores, goal_video=False):
+def fake_run(root, name, seed, agent, scores, goal_video=False, **overrides):
     logdir = root / name
     logdir.mkdir()
-    cfg.build(["pinpad", "debug"], {"agent": agent, "seed": seed, "logdir": str(logdir)}).save(
+    cfg.build(["pinpad", "debug"], {"agent": agent, "seed": seed, "logdir": str(logdir), **overrides}).save(
         logdir / "config.yaml")
     lines = [json.dumps({"step": 100 * (i + 1), "episode/score": s, "fps": 1.0})
              for i, s in enumerate(scores)]
@@ -157,3 +172,58 @@ def test_resume_drops_lines_that_are_not_metric_records(tmp_path):
     assert JSONLOutput(tmp_path).truncate_after(350) == len(MALFORMED) - 1  # step 350 is a record
     assert path.read_bytes() == b'{"step": 1}\n{"step": 350, "episode/score": "high"}\n{"step": 2}\n' \
         b'{"step": 3}\n'
+
+
+def test_viz_draws_a_panel_per_task_and_the_aggregate_of_normalised_scores(tmp_path, capsys):
+    # Two agents on two tasks, two seeds each; pinpad_five's runs also differ in a suite key (env.length),
+    # which does not make another method. Normalised, dreamer's runs score 0.5 and 0.7 on both tasks.
+    runs = [fake_run(tmp_path, f"{agent[0]}3{seed}", seed, agent, [score] * 3, task="pinpad_three")
+            for agent, scores in (("dreamer", (5, 7)), ("random", (1, 1))) for seed, score in enumerate(scores)]
+    runs += [fake_run(tmp_path, f"{agent[0]}5{seed}", seed, agent, [score * 2] * 3, task="pinpad_five",
+                      **{"env.length": 50}) for agent, scores in (("dreamer", (5, 7)), ("random", (1, 1)))
+             for seed, score in enumerate(scores)]
+    out = tmp_path / "plots" / "score.png"
+    args = ["viz", "--logdir", *map(str, runs), "--out", str(out)]
+    assert cli.main(args + ["--normalize", "pinpad_five=0:20", "pinpad_three=0:10"]) == 0
+    printed = capsys.readouterr().out
+    svg = out.with_suffix(".svg").read_text()
+    for text in ("task=pinpad_five", "task=pinpad_three", "aggregate over tasks and seeds", "agent=dreamer (2 seeds)",
+                 "agent=dreamer (2 tasks, 4 runs)", "agent=random (2 tasks, 4 runs)", "normalised episode/score"):
+        assert text in svg, text
+    # The pooled normalised scores 0.5, 0.7, 0.5, 0.7: the IQM cuts one from each end, mean(0.5, 0.7).
+    line = next(line for line in printed.splitlines() if "aggregate normalised episode/score of agent=dreamer" in line)
+    assert "near step 297: IQM 0.6, 95% interval [0.5, 0.7]" in line  # the last of 50 bins of 0-300
+    assert "IQM 0.1, 95% interval [0.1, 0.1]" in printed  # random: 1 of 10 and 2 of 20 on every run
+
+    ranges = tmp_path / "ranges.yaml"  # the same from a file; without a range for a task, nothing is drawn
+    ranges.write_text("pinpad_three: [0, 10]\n")
+    out.with_suffix(".svg").unlink()
+    assert cli.main(args + ["--normalize", str(ranges)]) == 2
+    assert f"--normalize gives no LOW:HIGH for pinpad_five, the task of {runs[4]}" in capsys.readouterr().err
+    assert not out.with_suffix(".svg").exists()
+    ranges.write_text("pinpad_three: [0, 10]\npinpad_five: [0, 20]\n")
+    assert cli.main(args + ["--normalize", str(ranges)]) == 0
+    assert "IQM 0.6," in capsys.readouterr().out
+
+    assert cli.main(args) == 0  # without ranges: the panels, and how to add the aggregate
+    assert "--normalize TASK=LOW:HIGH" in capsys.readouterr().out
+    svg = out.with_suffix(".svg").read_text()
+    assert "task=pinpad_five" in svg and "aggregate" not in svg
+
+
+def test_normalize_items_are_checked():
+    from director.viz import NormalizeError, parse_normalize
+    assert parse_normalize(["a=0:10", "b=-1:1.5"]) == {"a": (0.0, 10.0), "b": (-1.0, 1.5)}
+    for spec, message in (("a=1:1", "LOW and HIGH that differ"), ("a=0", "two numbers"),
+                          ("missing.yaml", "neither TASK=LOW:HIGH nor a YAML file")):
+        with pytest.raises(NormalizeError, match=message):
+            parse_normalize([spec])
+
+
+def test_viz_help_explains_the_aggregates(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["viz", "--help"])
+    assert exit_.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "interquartile mean (IQM, the mean of the middle half) over the seeds" in text
+    assert "--normalize TASK=LOW:HIGH|FILE" in text and "stratified bootstrap band" in text
