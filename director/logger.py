@@ -21,7 +21,6 @@ import io
 import json
 import math
 import pathlib
-import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -95,7 +94,7 @@ class TerminalOutput:
 
     def __init__(self, total_steps: int | None = None, stream=None):
         self.total = total_steps
-        self.stream = stream or sys.stdout
+        self.stream = stream  # None: sys.stdout when writing, also while a progress bar redirects it
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
         parts = [f"step {step:,}" + (f"/{self.total:,}" if self.total else "")]

@@ -462,7 +462,7 @@ def full_disk_after(monkeypatch, allowed: int):
 
 
 @pytest.mark.parametrize("allowed, failing", [(0, "config.yaml"), (1, "eval_replay/"), (3, "metrics.jsonl"),
-                                              (6, "/replay/"), (9, "checkpoints/ckpt_")])
+                                              (7, "/replay/"), (11, "checkpoints/ckpt_")])
 def test_full_disk_fails_cleanly_and_leaves_no_partial_file(tmp_path, monkeypatch, allowed, failing):
     from director.run.build import RunFailed, train
     logdir = tmp_path / "run"

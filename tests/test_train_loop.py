@@ -1,6 +1,7 @@
 """The training loop (docs/algorithm.md §9.2): its phases, and a random-agent run that resumes."""
 
 import json
+import types
 
 import numpy as np
 
@@ -147,6 +148,20 @@ def test_the_first_goal_video_holds_a_whole_episode_of_the_agent(tmp_path):
     frames, with_goal = videos[0][2], videos[1][2]
     assert frames.shape == (21, 64, 64, 3) and with_goal.shape == (21, 64, 128, 3)
     assert (with_goal[:, :, :64] == frames).all() and (with_goal[:, :, 64:] == 255).all()  # frame | goal
+
+
+def test_a_resumed_run_measures_env_steps_per_second_from_its_own_start(tmp_path, monkeypatch):
+    # A clock that advances one second per reading: each fps value is the env steps since the previous reading.
+    seconds = iter(range(10**6))
+    monkeypatch.setattr("director.run.control.time", types.SimpleNamespace(time=lambda: float(next(seconds))))
+    trainer, _ = recording_trainer(tmp_path)
+    trainer.run()
+    trainer.driver.close()
+    resumed, _ = recording_trainer(tmp_path, **{"train.steps": 120})
+    resumed.run()
+    resumed.driver.close()
+    first = next(record for record in _records(tmp_path) if record["step"] > 80)
+    assert first["fps"] == first["step"] - 80  # the 80 steps of the first process are not counted again
 
 
 def test_cartpole_trains_with_auto_keys_after_a_clear_error_about_its_short_episodes(tmp_path, capsys):

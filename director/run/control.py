@@ -93,7 +93,11 @@ class Rate:
     """Steps per second between calls; None when no step was taken or less than a second passed."""
 
     def __init__(self):
-        self.last = (time.time(), 0)
+        self.restart(0)
+
+    def restart(self, step: int) -> None:
+        """Measures from now and `step` on (e.g. a resumed run's step, after the uncounted eval prefill)."""
+        self.last = (time.time(), step)
 
     def __call__(self, step: int) -> float | None:
         now, (then, last_step) = time.time(), self.last

@@ -87,14 +87,12 @@ class Trainer:
             resumed = self.restore() if self.restored is None else bool(self.restored)
             resume_logs(self.logger, self.step, self.restored or None)
             print(f"[train] replay holds {self.replay.episodes} episodes, {self.replay.steps:,} steps")
-            self.progress = ProgressBar(self.settings.steps, self.step, self.settings.progress)
-            try:
+            with ProgressBar(self.settings.steps, self.step, self.settings.progress) as self.progress:
                 self._eval_prefill()
+                self._rate.restart(self.step)  # env steps per second of the counted steps from here on
                 if not resumed or self.replay.episodes == 0:
                     self._prefill()
                 self._train()
-            finally:
-                self.progress.close()
             if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
                 self._log(report=True)
             self.save()
