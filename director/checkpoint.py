@@ -29,6 +29,11 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be read or does not fit the agent."""
 
 
+class CheckpointMismatch(CheckpointError):
+    """A sound checkpoint that this run must not continue from as it was started (e.g. on another number
+    of processes): `CheckpointDir.load_latest` raises it at once, sets nothing aside and tries no older one."""
+
+
 class StorageError(OSError):
     """The logdir cannot be written (full disk, permissions); str() is the message alone."""
 
@@ -247,13 +252,15 @@ class CheckpointDir:
         e.g. loads it into the agent) returns without an error. Each newer unusable file is reported
         and, with `set_aside`, renamed to `<name>.unusable`. When no checkpoint is usable nothing is
         renamed (a config that does not fit any of them is more likely than damage to all of them)
-        and the newest one's error is raised.
+        and the newest one's error is raised. A CheckpointMismatch from `use` is raised at once.
         """
         errors: list[tuple[pathlib.Path, CheckpointError]] = []
         for path in reversed(self.paths()):
             try:
                 state = load(path, map_location)
                 check_usable(path, state, use)
+            except CheckpointMismatch:
+                raise
             except CheckpointError as error:
                 errors.append((path, error))
                 warnings.warn(f"{error}; trying an older checkpoint", RuntimeWarning, stacklevel=2)
@@ -282,6 +289,8 @@ def check_usable(path: pathlib.Path, state: dict[str, Any], use) -> None:
         return
     try:
         use(state)
+    except CheckpointMismatch:
+        raise
     except CheckpointError as error:
         raise CheckpointError(f"{path}: {error}") from None
     except torch.cuda.OutOfMemoryError:

@@ -63,6 +63,8 @@ def resolve_run(argv: list[str]) -> tuple[cfg.Config, pathlib.Path]:
 
 
 def cmd_train(argv: list[str]) -> int:
+    from director.distributed import quiet_unless_lead
+    quiet_unless_lead()  # under torchrun, rank 0 alone prints its progress
     config, logdir = resolve_run(argv)
     from director.run.build import resolve_device, train
     resolve_device(config.device)  # before any work

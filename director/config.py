@@ -34,6 +34,7 @@ PRESETS_FILE = pathlib.Path(__file__).with_name("configs.yaml")
 AGENTS = ("director", "dreamer", "random")
 PRECISIONS = ("auto", "32", "bf16")  # director.hardware resolves auto
 REWARD_TRANSFORMS = ("off", "sign", "tanh", "symlog")
+DIST_BACKENDS = ("auto", "gloo", "nccl")  # director.distributed picks auto's
 
 # Keys of earlier versions: old key (or group) -> the keys (or groups) it became.
 RENAMED = {
@@ -345,6 +346,7 @@ def check_values(config: Config) -> None:
     need(config.batch_size >= 1, "batch_size", "an integer >= 1")
     need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")
     need(config.transform_rewards in REWARD_TRANSFORMS, "transform_rewards", ", ".join(REWARD_TRANSFORMS))
+    need(config.dist.backend in DIST_BACKENDS, "dist.backend", ", ".join(DIST_BACKENDS))
     check_ranges(config)
     find_suite(config.task)  # raises with the known tasks
 

@@ -16,7 +16,10 @@ defaults:
   precision: auto            # auto | '32' | bf16 (autocast); auto: bf16 where the device computes it natively
   threads: 0                 # torch threads; 0 = 1 when env workers run in processes, else torch's default
   compile: false             # torch.compile the RSSM steps and every network (slow first step; see docs/benchmarks.md)
-  batch_size: 16
+  batch_size: 16             # per process: a run on N processes (torchrun) samples N x batch_size per update
+  dist:                      # runs on several processes started by torchrun (docs/distributed.md)
+    backend: auto            # auto | gloo | nccl; auto: NCCL when each rank has a GPU of its own, else gloo
+    timeout: 600.0           # seconds a rank waits for the others before the run stops
 
   env:
     amount: 4
@@ -127,6 +130,7 @@ ranges:
   seed: '[0, inf)'
   threads: '[0, inf)'            # 0: the default number of threads
   batch_size: '[1, inf)'
+  dist.timeout: '(0, inf)'
   env.amount: '[1, inf)'
   env.repeat: '[1, inf)'
   env.size: '[1, inf)'

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from director import distributed
+
 NORM_IMPLS = ("mean_std", "std", "off")
 
 
@@ -16,7 +18,8 @@ class Normalize(nn.Module):
     `mean_std`: (x − μ̂)·s; `std`: x·s (no mean subtraction); `off`: x (statistics still tracked).
     Before the first update the transform is the identity. Gradients flow through x, not the statistics.
     A batch whose statistics are not finite (a NaN or inf anywhere in x) is not folded in: the state
-    stays as it was and `skipped` (not saved in the state dict) counts the batch.
+    stays as it was and `skipped` (not saved in the state dict) counts the batch. On several ranks the
+    batch statistics are means over all ranks' batches (equal sizes), so every rank folds in the same.
     """
 
     def __init__(self, impl: str = "mean_std", decay: float = 0.99, max: float = 1e8):
@@ -31,8 +34,9 @@ class Normalize(nn.Module):
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
         x = x.detach().double()
-        mean = self.decay * self.mean + (1 - self.decay) * x.mean()
-        sqs = self.decay * self.sqs + (1 - self.decay) * (x * x).mean()
+        batch_mean, batch_sqs = distributed.mean(x.mean(), (x * x).mean())  # over every rank's batch
+        mean = self.decay * self.mean + (1 - self.decay) * batch_mean
+        sqs = self.decay * self.sqs + (1 - self.decay) * batch_sqs
         finite = torch.isfinite(mean) & torch.isfinite(sqs)  # checked on the device: no host sync
         self.mean.copy_(torch.where(finite, mean, self.mean))
         self.sqs.copy_(torch.where(finite, sqs, self.sqs))

@@ -9,6 +9,8 @@ from collections.abc import Iterable
 import torch
 from torch import nn
 
+from director import distributed
+
 WD_PATTERNS = ("kernel",)
 ADAPT_IMPLS = ("mult", "prop", "fixed")
 ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")
@@ -98,6 +100,9 @@ class Optimizer:
     applies `p ← p·(1 − wd·lr)` to kernels (parameters with ndim ≥ 2: weight matrices, conv kernels; never
     biases, norm parameters or 1-D vectors), then the Adam step. A non-finite loss or gradient skips the
     whole update. `scaler` is an optional `torch.amp.GradScaler` for CUDA float16.
+
+    On several ranks (director/distributed.py) the gradients and the loss are first averaged over the
+    ranks, so the norm, the clipping, the skip decision and the step are the same on all of them.
     """
 
     def __init__(self, name: str, params_or_modules: nn.Module | Iterable, lr: float, eps: float = 1e-6,
@@ -132,12 +137,15 @@ class Optimizer:
         if self.scaler is not None:
             self.scaler.unscale_(self.opt)
         with torch.no_grad():
+            checked = loss.detach()
+            if distributed.active():  # every rank continues with the same mean gradients and loss
+                checked = distributed.average_gradients(params, checked)
             updated = [p for p in params if p.grad is not None]
             grads = [p.grad for p in updated]
             norm = _global_norm(grads, loss.device)  # before clipping
             if self.clip and grads:
                 torch._foreach_mul_(grads, self.clip / norm.clamp(min=self.clip))
-            finite = torch.isfinite(loss.detach()) & torch.isfinite(norm)
+            finite = torch.isfinite(checked) & torch.isfinite(norm)
             if finite.item():  # the one host sync of the step
                 kernels = [p for p in updated if p.ndim >= 2]
                 if self.wd and kernels:
@@ -192,7 +200,7 @@ class AutoAdapt(nn.Module):
     then returns (sg(scale)·reg, or −sg(scale)·reg when `inverse`; same shape as reg) and metrics
     `mean`, `std` (of reg), `scale_mean`, `scale_std` (unprefixed; the caller adds its name).
     A regulariser with a non-finite mean in any dimension leaves the whole scale as it was; `skipped`
-    (not saved in the state dict) counts such updates.
+    (not saved in the state dict) counts such updates. On several ranks the mean is over all ranks' batches.
     """
 
     def __init__(self, shape: tuple = (), target: float = 1.0, min: float = 1e-5, max: float = 1.0,
@@ -215,6 +223,7 @@ class AutoAdapt(nn.Module):
             raise ValueError(f"AutoAdapt of shape {self.shape} got a regulariser of shape {list(reg.shape)}")
         reg = reg.detach().float()
         avg = reg.mean(dim=tuple(range(lead))) if lead else reg
+        avg, = distributed.mean(avg)  # the mean over every rank's batch: one scale on all ranks
         if self.impl == "mult":
             above = avg > (1 + self.thres) * self.target
             below = avg < self.target / (1 + self.thres)

@@ -1,12 +1,15 @@
 """Builds the parts of a run from a config: torch, the envs' driver, the replays, the agents, the trainer.
 
-`train(config)` builds a run in `config.logdir` and runs it; `director eval` and `director bench`
-use the factories below to build their envs and agents the same way.
+`train(config)` builds a run in `config.logdir` and runs it, on every rank when torchrun started
+several (docs/distributed.md); `director eval` and `director bench` use the factories below to build
+their envs and agents the same way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 import pathlib
 from typing import Any
 
@@ -14,6 +17,7 @@ import torch
 
 from director import checkpoint as ckpt
 from director import config as cfg
+from director import distributed
 from director.agent import Agent, RandomAgent
 from director.envs import episode_metrics, make_env, maker_options
 from director.hardware import keep_freed_memory
@@ -55,14 +59,21 @@ def resolve_device(name: str) -> torch.device:
         raise cfg.ConfigError(f"device '{name}': {error}; accepted: auto, cpu, cuda, cuda:N") from None
 
 
-def setup_torch(config) -> torch.device:
-    """Seeds torch, sets its threads and the allocator (hardware.keep_freed_memory), resolves `config.device`."""
-    torch.manual_seed(config.seed)
+def setup_torch(config, where: distributed.World | None = None) -> torch.device:
+    """Seeds torch, sets its threads and the allocator (hardware.keep_freed_memory), resolves `config.device`.
+
+    On rank `where.rank` of several: the rank's seed, the local rank's GPU, and without `threads` or
+    OMP_NUM_THREADS an equal share of the machine's cores.
+    """
+    where = where or distributed.World()
+    torch.manual_seed(distributed.rank_seed(config.seed, where.rank))
     keep_freed_memory()
     threads = config.threads or (1 if config.env.parallel == "process" else 0)
+    if not threads and where.size > 1 and "OMP_NUM_THREADS" not in os.environ:
+        threads = max(1, (os.cpu_count() or 1) // where.local_size)
     if threads:
         torch.set_num_threads(threads)
-    return resolve_device(config.device)
+    return distributed.rank_device(resolve_device(config.device), where)
 
 
 def env_options(config) -> dict[str, Any]:
@@ -76,11 +87,13 @@ def env_options(config) -> dict[str, Any]:
             if key not in DRIVER_OPTIONS and (key in takes or value != defaults[key])}
 
 
-def make_driver(config, amount: int | None = None) -> Driver:
+def make_driver(config, amount: int | None = None, seed: int | None = None) -> Driver:
+    """The envs of `config.task`, seeded by `seed` (default: the config's)."""
     make = functools.partial(make_env, config.task, **env_options(config))
     e = config.env
     return Driver([make] * (amount or e.amount), parallel=e.parallel == "process", restart=e.restart,
-                  timeout=e.timeout, seed=config.seed, max_failures=e.max_failures, backoff=e.backoff)
+                  timeout=e.timeout, seed=config.seed if seed is None else seed, max_failures=e.max_failures,
+                  backoff=e.backoff)
 
 
 def make_agent(config, obs_space, act_space: ActionSpace, device: torch.device) -> Agent:
@@ -116,20 +129,30 @@ def settings(config) -> Settings:
                     max_nonfinite=t.max_nonfinite, log_keys_video=tuple(t.log_keys_video))
 
 
+def replay_directory(logdir: pathlib.Path, where: distributed.World) -> pathlib.Path:
+    """`logdir/replay`, or rank k's shard `logdir/replay/rank<k>` in a run on several ranks."""
+    return logdir / "replay" if where.size == 1 else logdir / "replay" / f"rank{where.rank}"
+
+
 def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, device: torch.device) -> Trainer:
-    """The replays (reloaded from `logdir`), agents and checkpoint folder around a built driver."""
-    replay = Replay(logdir / "replay", config.replay.size, config.replay.chunk, seed=config.seed,
+    """The replays (reloaded from `logdir`), agents and checkpoint folder around a built driver.
+
+    On several ranks: this rank's replay shard and seed; the eval replay is the lead's alone.
+    """
+    where = distributed.world()
+    seed = distributed.rank_seed(config.seed, where.rank)
+    replay = Replay(replay_directory(logdir, where), config.replay.size, config.replay.chunk, seed=seed,
                     prio_starts=config.replay.prio_starts, prio_ends=config.replay.prio_ends)
     replay.load()
     eval_replay = None
-    if config.train.eval_fill > 0:
+    if config.train.eval_fill > 0 and where.lead:
         eval_replay = Replay(logdir / "eval_replay", max(config.train.eval_fill * 10, 100000),
                              config.replay.chunk, seed=config.seed + 1)
         eval_replay.load()
     t = config.train
     episodes = EpisodeStats(t.log_keys_sum, t.log_keys_mean, t.log_keys_max, episode_metrics(config.task))
     return Trainer(make_agent(config, driver.obs_space, driver.act_space, device),
-                   RandomAgent(driver.act_space, config.seed), replay, driver, logger,
+                   RandomAgent(driver.act_space, seed), replay, driver, logger,
                    ckpt.CheckpointDir(logdir / "checkpoints", t.keep_checkpoints), settings(config), episodes,
                    eval_replay=eval_replay, device=device, config=config.to_dict())
 
@@ -142,29 +165,49 @@ def train(config) -> None:
     leaves the logdir as it was, apart from its lock file (and a fresh logdir is removed again).
     Raises RunFailed (message and exit status, no traceback) when training diverged, the logdir
     is in use or cannot be written (full disk, permissions), no checkpoint can be used, or an env
-    failed for good (after a checkpoint once training began).
+    failed for good (after a checkpoint once training began), and on several ranks when another
+    rank stopped answering or was started with another config.
     """
     logdir = pathlib.Path(config.logdir)
     try:
-        device = setup_torch(config)
-        with LogdirLock(logdir, "train"):
-            _train(config, logdir, device)
+        where = distributed.launched()
+        device = setup_torch(config, where)
+        distributed.start(where, device, config.dist.backend, config.dist.timeout)
+        try:
+            distributed.check_same(cfg.flatten(config.to_dict()), "config")
+            with lead_lock(logdir):
+                _train(config, logdir, device)
+        finally:
+            distributed.stop()
     except TrainingDiverged as error:
         raise RunFailed(f"error: {error}", status=1) from error
-    except (ckpt.StorageError, ckpt.CheckpointError, EnvFailed, LogdirLocked) as error:
+    except (ckpt.StorageError, ckpt.CheckpointError, EnvFailed, LogdirLocked, distributed.PeerLost,
+            distributed.ConfigMismatch) as error:
         raise RunFailed(f"error: {error}") from error
 
 
+@contextlib.contextmanager
+def lead_lock(logdir: pathlib.Path):
+    """The logdir's lock (director/lock.py), held by the lead for the run; every rank fails when it is taken."""
+    lock = LogdirLock(logdir, "train")
+
+    def acquire() -> None:
+        lock.acquire()
+
+    distributed.from_lead(acquire)
+    try:
+        yield
+    finally:
+        lock.release()  # nothing on the ranks that do not hold it
+
+
 def _train(config, logdir: pathlib.Path, device: torch.device) -> None:
-    logger = Logger(logdir, total_steps=config.train.steps)  # writes nothing before the first log
-    driver = make_driver(config)
+    logger = Logger(logdir, total_steps=config.train.steps)  # writes nothing before the first log (the lead's)
+    driver = make_driver(config, seed=distributed.rank_seed(config.seed, distributed.world().rank))
     try:
         trainer = build_trainer(config, logdir, logger, driver, device)
         trainer.restore()
-        config.save(logdir / "config.yaml")
-        removed = ckpt.remove_partial_writes(logdir)
-        if removed:
-            print(f"[train] removed {len(removed)} partial file(s) that an interrupted write left behind")
+        distributed.from_lead(lambda: _prepare_logdir(config, logdir))  # before any rank writes to it
         trainer.run()
     except BaseException:
         driver.close()
@@ -172,3 +215,11 @@ def _train(config, logdir: pathlib.Path, device: torch.device) -> None:
         raise
     driver.close()
     logger.close()
+
+
+def _prepare_logdir(config, logdir: pathlib.Path) -> None:
+    """Writes config.yaml and removes the partial files of interrupted writes (the lead's job)."""
+    config.save(logdir / "config.yaml")
+    removed = ckpt.remove_partial_writes(logdir)
+    if removed:
+        print(f"[train] removed {len(removed)} partial file(s) that an interrupted write left behind")

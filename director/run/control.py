@@ -112,14 +112,18 @@ class StopSignals:
     def name(self) -> str:
         return signal.Signals(self.signal).name if self.signal is not None else ""
 
-    def raise_if_asked(self, step: int, save: Callable[[], pathlib.Path] | None) -> None:
-        """After a signal: saves (with `save`, once training began), says what happened, raises Interrupted."""
-        if self.signal is None:
+    def raise_if_asked(self, step: int, save: Callable[[], pathlib.Path] | None, elsewhere: int = 0) -> None:
+        """After a signal: saves (with `save`, once training began), says what happened, raises Interrupted.
+
+        `elsewhere` is the number of a signal that another rank of the run received (docs/distributed.md).
+        """
+        if self.signal is None and not elsewhere:
             return
+        name = self.name or f"{signal.Signals(elsewhere).name} (sent to another rank)"
         if save is not None:
-            message = f"stopped by {self.name} at step {step:,}; saved {save()}; the same command continues"
+            message = f"stopped by {name} at step {step:,}; saved {save()}; the same command continues"
         else:  # a checkpoint now would make the resumed run skip the rest of the prefill
-            message = (f"stopped by {self.name} at step {step:,} while prefilling, before the first "
+            message = (f"stopped by {name} at step {step:,} while prefilling, before the first "
                        f"checkpoint; the same command starts again")
         say(f"[train] {message}")  # also when stdout is a closed pipe: the checkpoint is saved
         raise Interrupted(message)

@@ -303,6 +303,10 @@ class Driver:
 
     def step(self, policy: Policy) -> int:
         """One step of every env; returns how many episodes ended."""
+        return self.emit(self.collect(policy))
+
+    def collect(self, policy: Policy) -> list[Transition]:
+        """The first half of `step`: the policy's actions, each env's transition (restarting failed envs)."""
         n = len(self.envs)
         if self._obs is None:
             needs_reset = [True] * n
@@ -337,6 +341,10 @@ class Driver:
             transition["action"] = np.zeros(self.act_space.shape, np.float32) if needs_reset[i] \
                 else actions[i]
             transitions.append(transition)
+        return transitions
+
+    def emit(self, transitions: list[Transition]) -> int:
+        """The second half of `step`: the callbacks of each transition; returns how many episodes ended."""
         for i, transition in enumerate(transitions):
             for callback in self._callbacks:
                 callback(transition, i)

@@ -4,6 +4,11 @@ and resuming a run from its newest checkpoint.
 Each part has `state_dict()` and `load_state_dict(state)`: the agents, replays, driver and episode
 statistics are parts themselves; the small adapters below make parts of the loop's counters,
 torch's random generators, the metrics gathered since the last log line and the config.
+
+A run on several ranks (docs/distributed.md) has parts that every rank holds alike (the agent, the
+counters) and parts of each rank's own (`local`: its envs, replay shard, random streams, pending
+metrics). Its checkpoint has the layout of a one-process checkpoint with rank 0's own parts, plus
+`world`: {'size': W, 'ranks': [the own parts of rank 1, ..., rank W-1]}.
 """
 
 from __future__ import annotations
@@ -16,8 +21,11 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from director.checkpoint import CheckpointDir, CheckpointError, load_into
+from director import distributed
+from director.checkpoint import CheckpointDir, CheckpointError, CheckpointMismatch, check_usable, load, load_into
 from director.logger import Logger, to_scalar
+
+WORLD = "world"  # the checkpoint entry of a run on several ranks
 
 
 class Part(Protocol):
@@ -30,19 +38,24 @@ class RunState:
 
     `add(missing=f, **parts)` makes the parts optional: loading a checkpoint that lacks one calls
     `f()` instead (`keep` leaves the fresh value). A part saved as None counts as missing.
+    `add(local=True, ...)` marks parts that each rank of a distributed run holds for itself.
     """
 
     def __init__(self):
         self.parts: dict[str, Part] = {}
         self.missing: dict[str, Callable[[], None]] = {}
+        self.local: list[str] = []
 
-    def add(self, missing: Callable[[], None] | None = None, **parts: Part) -> None:
+    def add(self, missing: Callable[[], None] | None = None, local: bool = False, **parts: Part) -> None:
         self.parts.update(parts)
         if missing is not None:
             self.missing.update(dict.fromkeys(parts, missing))
+        if local:
+            self.local.extend(parts)
 
-    def state_dict(self) -> dict[str, Any]:
-        return {name: part.state_dict() for name, part in self.parts.items()}
+    def state_dict(self, names: list[str] | None = None) -> dict[str, Any]:
+        """The parts' states (only those in `names`, when given)."""
+        return {name: part.state_dict() for name, part in self.parts.items() if names is None or name in names}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         absent = [name for name in self.parts if state.get(name) is None and name not in self.missing]
@@ -55,14 +68,60 @@ class RunState:
                 load_into(part, state[name], name)
 
 
+def checkpoint_state(state: RunState) -> dict[str, Any] | None:
+    """What the lead writes as the checkpoint (a collective on several ranks; None on the other ranks)."""
+    if not distributed.active():
+        return state.state_dict()
+    lead = distributed.world().lead
+    own = state.state_dict() if lead else state.state_dict(state.local)
+    ranks = distributed.gather(None if lead else distributed.to_cpu(own))
+    if not lead:
+        return None
+    own[WORLD] = {"size": len(ranks), "ranks": ranks[1:]}
+    return own
+
+
+def for_rank(saved: dict[str, Any], where: distributed.World, directory: pathlib.Path) -> dict[str, Any]:
+    """The parts rank `where.rank` loads from a checkpoint; CheckpointMismatch if another world size wrote it."""
+    world = saved.get(WORLD) or {"size": 1, "ranks": []}
+    size = int(world["size"])
+    if size != where.size:
+        how = ("run it without torchrun (or with one process)" if size == 1 else
+               f"run it with torchrun on {size} processes in all (nodes x processes per node)")
+        raise CheckpointMismatch(
+            f"the checkpoints in {directory} were written by a run on {size} process{'es' * (size > 1)}, and this "
+            f"one has {where.size}: every process keeps its own replay shard and random streams, so the run "
+            f"continues only on {size}; {how}, or train in a new logdir")
+    if where.rank == 0:
+        return saved
+    return {**saved, **world["ranks"][where.rank - 1]}
+
+
 def restore(state: RunState, checkpoints: CheckpointDir, device: str | torch.device) -> pathlib.Path | None:
     """Loads the newest usable checkpoint into `state`; returns its path, or None when there is none.
 
     A newer checkpoint that cannot be loaded into `state` is renamed aside (CheckpointDir.load_latest);
-    nothing else is written.
+    nothing else is written. On several ranks the lead chooses the checkpoint, every rank loads its
+    parts from it (the logdir must be on a file system they share), and all fail when one does.
     """
-    found = checkpoints.load_latest(map_location=device, use=state.load_state_dict)
-    return found[0] if found is not None else None
+    where = distributed.world()
+
+    def use(saved: dict[str, Any]) -> None:
+        state.load_state_dict(for_rank(saved, where, checkpoints.directory))
+
+    def newest() -> pathlib.Path | None:
+        found = checkpoints.load_latest(map_location=device, use=use)
+        return found[0] if found is not None else None
+
+    path = distributed.from_lead(newest)
+    error = None
+    if path is not None and not where.lead:
+        try:
+            check_usable(path, load(path, device), use)
+        except CheckpointError as failed:
+            error = failed
+    distributed.raise_if_any(error, f"the ranks cannot all continue from {path}")
+    return path
 
 
 def resume_logs(logger: Logger, step: int, restored: pathlib.Path | None) -> None:
@@ -152,6 +211,17 @@ class PendingMetrics:
 
     def state_dict(self) -> dict[str, list[float]]:
         return {key: [s for s in map(to_scalar, values) if s is not None] for key, values in self.values.items()}
+
+    def take(self) -> dict[str, list[float]]:
+        """The scalars gathered so far (as `state_dict`), emptying the buffer: what a rank sends to the lead."""
+        scalars = self.state_dict()
+        self.values.clear()
+        return scalars
+
+    def extend(self, scalars: dict[str, list[float]]) -> None:
+        """Adds the scalars another rank took."""
+        for key, values in scalars.items():
+            self.values[key].extend(values)
 
     def load_state_dict(self, state: dict[str, list[float]]) -> None:
         self.values = defaultdict(list, {k: list(v) for k, v in state.items()})

@@ -9,6 +9,12 @@ The `Trainer` receives built objects (director/run/build.py makes them from a co
 each a driver loop with its own callbacks per env transition (count, replay, episode statistics,
 "update if due") and per vector step (video, log line, checkpoint when due). Everything needed to
 continue is in the checkpoint (`self.state`); the replays reload their episodes from disk.
+
+On several ranks (docs/distributed.md) every rank runs this loop on its own envs and replay shard, in
+step: `step` counts the env steps of all ranks, so the clocks fire at the same steps everywhere; the
+decisions that lead to collectives (prefill done, stop, env failure) are taken by all ranks together
+(director/distributed.py); the lead alone prefills the eval replay and writes metrics, videos and
+checkpoints, with the metrics of every rank.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from typing import Any
 import torch
 
 from director import checkpoint as ckpt
+from director import distributed
 from director.agent import Agent
 from director.logger import Logger
 from director.replay import Replay
@@ -28,7 +35,18 @@ from director.run.control import Clocks, Rate, Settings, StopSignals
 from director.run.driver import Driver, EnvFailed
 from director.run.episodes import EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
-from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep, restore, resume_logs
+from director.run.state import (
+    Attribute,
+    CudaRNG,
+    PendingMetrics,
+    RunState,
+    Saved,
+    TorchRNG,
+    checkpoint_state,
+    keep,
+    restore,
+    resume_logs,
+)
 
 
 @dataclasses.dataclass
@@ -39,6 +57,7 @@ class Phase:
     after_step: list[Callable[[], None]]              # per vector step
     done: Callable[[], bool]
     training: bool = False  # reports are logged and a stop saves a checkpoint only while training
+    together: bool = True   # all ranks run the phase in step; False: one rank alone, without collectives
 
 
 class Trainer:
@@ -48,9 +67,10 @@ class Trainer:
         self.agent, self.random_agent, self.replay, self.eval_replay = agent, random_agent, replay, eval_replay
         self.driver, self.logger, self.checkpoints, self.settings = driver, logger, checkpoints, settings
         self.episodes, self.device = episodes, device
+        self.world = distributed.world()
         s = settings
         self.learner = Learner(agent, replay, s.batch_size, s.max_nonfinite)
-        self.step, self.logged_step = 0, -1  # env steps (summed over envs), the step of the last log line
+        self.step, self.logged_step = 0, -1  # env steps (summed over envs and ranks), the step of the last log line
         self.clocks = Clocks(train=s.train_every, log=s.log_every, save=s.save_every, video=s.video_every,
                              report=s.report_every or s.log_every)
         self.videos = VideoRecorder(s.log_keys_video)
@@ -62,14 +82,18 @@ class Trainer:
         self._periodic = [self._video_if_due, self._log_if_due]
         driver.on_step(lambda transition, worker: [f(transition, worker) for f in self.phase.on_transition])
         self.state = RunState()
+        # In the order of earlier versions' checkpoints; `local`: each rank's own.
         self.state.add(step=Attribute(self, "step"), updates=Attribute(self.learner, "updates"), every=self.clocks,
-                       agent=agent, random_agent=random_agent, replay=replay, torch_rng=TorchRNG())
+                       agent=agent)
+        self.state.add(random_agent=random_agent, replay=replay, torch_rng=TorchRNG(), local=True)
         self.state.add(logged_step=Attribute(self, "logged_step"),  # older checkpoints: logged at their step
                        missing=lambda: setattr(self, "logged_step", self.step))
-        self.state.add(nonfinite_updates=Attribute(self.learner, "nonfinite_updates"), driver=driver, episodes=episodes,
-                       pending=self.pending, cuda_rng=CudaRNG(), config=Saved(config), missing=keep)
+        self.state.add(nonfinite_updates=Attribute(self.learner, "nonfinite_updates"), missing=keep)
+        self.state.add(driver=driver, episodes=episodes, pending=self.pending, cuda_rng=CudaRNG(), missing=keep,
+                       local=True)
+        self.state.add(config=Saved(config), missing=keep)
         if eval_replay is not None:
-            self.state.add(eval_replay=eval_replay, missing=keep)
+            self.state.add(eval_replay=eval_replay, missing=keep, local=True)
 
     # --- the phases ---------------------------------------------------------
     def run(self) -> None:
@@ -77,19 +101,40 @@ class Trainer:
 
         Restores the newest usable checkpoint first, unless `restore()` was called already.
         An env that fails for good (EnvFailed) stops the run with a checkpoint once training began.
+        On several ranks, a rank that stops answering stops the others with PeerLost.
         """
         with StopSignals() as self._stop:
-            resumed = self.restore() if self.restored is None else bool(self.restored)
+            try:
+                self._phases()
+            except distributed.PeerLost as error:
+                raise distributed.PeerLost(f"{error}; stopped at step {self.step:,}; {self._continue_from()}") \
+                    from error
+
+    def _phases(self) -> None:
+        resumed = self.restore() if self.restored is None else bool(self.restored)
+        if self.world.lead:
             resume_logs(self.logger, self.step, self.restored or None)
-            print(f"[train] replay holds {self.replay.episodes} episodes, {self.replay.steps:,} steps")
-            self._eval_prefill()
-            if not resumed or self.replay.episodes == 0:
-                self._prefill()
-            self._train()
-            if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
-                self._log(report=True)
-            self.save()
-            self.logger.flush()
+        episodes, steps = map(sum, zip(*distributed.all_gather((self.replay.episodes, self.replay.steps))))
+        print(f"[train] replay holds {episodes} episodes, {steps:,} steps"
+              + (f" in {self.world.size} shards" if self.world.size > 1 else ""))
+        self._eval_prefill()
+        if not resumed or not self._replays_ready():
+            self._prefill()
+        self._train()
+        if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
+            self._log(report=True)
+        self.save()
+        self.logger.flush()
+
+    def _replays_ready(self) -> bool:
+        """Whether every rank's replay holds an episode to sample from."""
+        return distributed.all_true(self.replay.episodes > 0)
+
+    def _continue_from(self) -> str:
+        latest = self.checkpoints.latest()
+        if latest is None:
+            return "no checkpoint was written yet: the same command starts the run again"
+        return f"the newest checkpoint is {latest}: the same command continues from it"
 
     def _eval_prefill(self) -> None:
         """Random actions into the eval replay until this phase took `eval_fill` steps and an episode ended."""
@@ -106,17 +151,17 @@ class Trainer:
 
         self.driver.reset()
         self._run(Phase("eval prefill", self.random_agent, [replay.add, lambda t, worker: steps.append(worker)],
-                        [], done))
+                        [], done, together=False))  # the lead's alone: the other ranks have no eval replay
         self.driver.reset()  # the train replay starts from fresh episodes
 
     def _prefill(self) -> None:
         """Random actions into the train replay up to `train_fill` steps and an episode; then `pretrain` updates."""
         s = self.settings
-        if self.step < s.train_fill or not self.replay.episodes:
+        if self.step < s.train_fill or not self._replays_ready():
             print(f"[train] prefilling the replay with the random agent ({s.train_fill:,} steps)")
             self._run(Phase("prefill", self.random_agent, self._record, self._periodic,
-                            lambda: self.step >= s.steps or (self.step >= s.train_fill and self.replay.episodes > 0)))
-        for _ in range(s.pretrain if self.replay.episodes else 0):
+                            lambda: self.step >= s.steps or (self.step >= s.train_fill and self._replays_ready())))
+        for _ in range(s.pretrain if self._replays_ready() else 0):
             self._update()
         self.driver.state = None  # the envs continue their episodes under the agent
 
@@ -135,14 +180,31 @@ class Trainer:
                 self.logger.video(self.step, name, frames)
             return outputs["action"], state
 
+        together = phase.together and distributed.active()
         while not phase.done():
-            self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None)
+            failure = None
+            if not together:
+                self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None)
             try:
-                self.driver.step(act)
+                transitions = self.driver.collect(act)
             except EnvFailed as error:
-                raise self._env_failed(error, phase) from error
+                if not together:
+                    raise self._env_failed(error, phase) from error
+                failure = error
+            if together:  # before the callbacks: their updates are collectives
+                self._agree(phase, failure)
+            self.driver.emit(transitions)
             for hook in phase.after_step:
                 hook()
+
+    def _agree(self, phase: Phase, failure: EnvFailed | None) -> None:
+        """All ranks stop together when one was sent a stop signal or lost an env for good."""
+        signal, failed = distributed.any_flags(self._stop.signal or 0, failure is not None)
+        if failed:
+            messages = distributed.all_gather(None if failure is None else str(failure))
+            error = EnvFailed("; ".join(f"rank {rank}: {text}" for rank, text in enumerate(messages) if text))
+            raise self._env_failed(error, phase) from failure
+        self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None, elsewhere=signal)
 
     def _env_failed(self, error: EnvFailed, phase: Phase) -> EnvFailed:
         """The error to stop with after an env failed for good: with a checkpoint once training began."""
@@ -153,7 +215,7 @@ class Trainer:
 
     # --- per env transition -------------------------------------------------
     def _count(self, transition: dict, worker: int) -> None:
-        self.step += 1
+        self.step += self.world.size  # every rank takes this step with its own envs
 
     def _add_episode(self, transition: dict, worker: int) -> None:
         self.pending.add(self.episodes.add(transition, worker) or {})
@@ -173,7 +235,7 @@ class Trainer:
 
     # --- per vector step ------------------------------------------------------
     def _video_if_due(self) -> None:
-        if self.clocks["video"](self.step):
+        if self.clocks["video"](self.step) and self.world.lead:
             self.videos.wanted = True
 
     def _log_if_due(self) -> None:
@@ -185,7 +247,13 @@ class Trainer:
             self.save()
 
     def _log(self, report: bool = False) -> None:
-        """Logs the metrics since the last call; agent reports when due (or `report`)."""
+        """Logs the metrics since the last call (of every rank); agent reports when due (or `report`)."""
+        ranks = distributed.gather((self.pending.take(), self.replay.stats(), self.driver.stats()))
+        if ranks is None:  # the lead logs
+            self.logged_step = self.step
+            return
+        for scalars, _, _ in ranks:
+            self.pending.extend(scalars)
         metrics: dict[str, Any] = self.pending.means()
         batch = self.learner.last_batch
         if self.phase.training and batch is not None and (self.clocks["report"](self.step) or report):
@@ -196,19 +264,22 @@ class Trainer:
         fps = self._rate(self.step)
         if fps is not None:
             metrics["fps"] = fps
-        metrics.update({f"replay/{k}": v for k, v in self.replay.stats().items()})
-        metrics.update(self.driver.stats())
+        metrics.update({f"replay/{k}": v for k, v in distributed.summed(r[1] for r in ranks).items()})
+        metrics.update(distributed.summed(r[2] for r in ranks))
         metrics.update({"train/updates": self.learner.updates,
                         "train/nonfinite_updates": self.learner.nonfinite_updates})
         self.logger.log(self.step, metrics)
         self.logged_step = self.step
 
     # --- checkpoints ----------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        return self.state.state_dict()
+    def state_dict(self) -> dict[str, Any] | None:
+        """The checkpoint's contents (on several ranks: a collective, None on all ranks but the lead)."""
+        return checkpoint_state(self.state)
 
     def save(self) -> pathlib.Path:
-        return self.checkpoints.save(self.step, self.state_dict())
+        """Writes a checkpoint (the lead, with every rank's own parts); returns its path on every rank."""
+        state = self.state_dict()
+        return distributed.from_lead(lambda: self.checkpoints.save(self.step, state))
 
     def _save_and_flush(self) -> pathlib.Path:
         path = self.save()
@@ -223,6 +294,9 @@ class Trainer:
         `max_nonfinite` skips in a row in this process, not after a count an old checkpoint holds.
         """
         found = restore(self.state, self.checkpoints, self.device)
+        nets = getattr(self.agent, "nets", None)
+        if isinstance(nets, torch.nn.Module):  # the same weights on every rank, restored or fresh
+            distributed.share_module(nets)
         self.learner.forget_skips()
         self.restored = found or False
         return found is not None
