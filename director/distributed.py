@@ -204,7 +204,12 @@ def average_gradients(params: list[nn.Parameter], loss: torch.Tensor) -> torch.T
     anyone = flat[1:1 + len(params)].cpu() > 0
     parts = flat[1 + len(params):].split([p.numel() for p in params])
     for param, part, present in zip(params, parts, anyone.tolist()):
-        param.grad = part.view_as(param).to(param.dtype) if present else None
+        if not present:
+            param.grad = None
+        elif param.grad is None:
+            param.grad = part.view_as(param).to(param.dtype, copy=True)
+        else:  # into the gradient's own memory: the later steps then compute as in a single process
+            param.grad.copy_(part.view_as(param))
     return flat[0]
 
 

@@ -112,14 +112,17 @@ class StopSignals:
     def name(self) -> str:
         return signal.Signals(self.signal).name if self.signal is not None else ""
 
-    def raise_if_asked(self, step: int, save: Callable[[], pathlib.Path] | None, elsewhere: int = 0) -> None:
+    def raise_if_asked(self, step: int, save: Callable[[], pathlib.Path] | None, agreed: int | None = None) -> None:
         """After a signal: saves (with `save`, once training began), says what happened, raises Interrupted.
 
-        `elsewhere` is the number of a signal that another rank of the run received (docs/distributed.md).
+        `agreed` is the signal that the ranks of a distributed run agreed on (0: none; docs/distributed.md),
+        which then decides instead of this process's own: a signal that arrives after the ranks agreed
+        waits for the next agreement.
         """
-        if self.signal is None and not elsewhere:
+        number = self.signal if agreed is None else agreed or None
+        if number is None:
             return
-        name = self.name or f"{signal.Signals(elsewhere).name} (sent to another rank)"
+        name = signal.Signals(number).name + ("" if number == self.signal else " (sent to another rank)")
         if save is not None:
             message = f"stopped by {name} at step {step:,}; saved {save()}; the same command continues"
         else:  # a checkpoint now would make the resumed run skip the rest of the prefill

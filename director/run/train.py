@@ -204,7 +204,7 @@ class Trainer:
             messages = distributed.all_gather(None if failure is None else str(failure))
             error = EnvFailed("; ".join(f"rank {rank}: {text}" for rank, text in enumerate(messages) if text))
             raise self._env_failed(error, phase) from failure
-        self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None, elsewhere=signal)
+        self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None, agreed=signal)
 
     def _env_failed(self, error: EnvFailed, phase: Phase) -> EnvFailed:
         """The error to stop with after an env failed for good: with a checkpoint once training began."""

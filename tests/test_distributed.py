@@ -1,0 +1,355 @@
+"""Training on several processes (director/distributed.py, docs/distributed.md): two CPU ranks over gloo.
+
+The ranks are separate processes that join one world through the environment variables torchrun sets;
+a test that kills one rank starts them itself, so no launcher stops the other before it can report.
+"""
+
+import multiprocessing
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from director import bench, distributed
+from director import config as cfg
+from director.checkpoint import CheckpointDir, CheckpointMismatch
+from director.envs import make_env
+from director.run.build import make_agent
+from director.run.state import RunState, for_rank
+from director.spaces import ActionSpace
+
+TINY = {"rssm.deter": 32, "batch_size": 2, "replay.chunk": 6, "worker_report_horizon": 2, "env.length": 12,
+        "device": "cpu", "threads": 1}
+UPDATES = 3  # per phase of the agent test
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def rank_env(rank: int, size: int, port: int) -> dict[str, str]:
+    """The variables torchrun sets for rank `rank` of `size` on one machine."""
+    return {"RANK": str(rank), "WORLD_SIZE": str(size), "LOCAL_RANK": str(rank), "LOCAL_WORLD_SIZE": str(size),
+            "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+
+
+def _as_rank(rank, size, port, timeout, target, args):
+    os.environ.update(rank_env(rank, size, port))
+    torch.set_num_threads(1)
+    distributed.start(distributed.launched(), torch.device("cpu"), "gloo", timeout)
+    try:
+        target(rank, *args)
+    finally:
+        distributed.stop()
+
+
+def launch(target, *args, size=2, timeout=30.0, deadline=120.0) -> list[int]:
+    """Runs `target(rank, *args)` on every rank of a world of `size` processes; returns their exit codes."""
+    context = multiprocessing.get_context("spawn")
+    port = free_port()
+    processes = [context.Process(target=_as_rank, args=(rank, size, port, timeout, target, args))
+                 for rank in range(size)]
+    for process in processes:
+        process.start()
+    end = time.monotonic() + deadline
+    for process in processes:
+        process.join(max(0.0, end - time.monotonic()))
+    for process in processes:
+        if process.is_alive():
+            process.kill()
+            process.join()
+    return [process.exitcode for process in processes]
+
+
+def tiny_agent():
+    config = cfg.build(["pinpad", "debug"], TINY)
+    env = make_env(config.task, length=config.env.length)
+    obs_space, act_space = env.observation_space, ActionSpace(env.action_space)
+    env.close()
+    return make_agent(config, obs_space, act_space, torch.device("cpu")), obs_space, act_space, config
+
+
+def batch(obs_space, act_space, config, seed):
+    rng = np.random.default_rng(seed)
+    return bench.synthetic_batch(obs_space, act_space, config.batch_size, config.replay.chunk, rng)
+
+
+def assert_identical(a, b, where="state"):
+    """Equal to the bit: the same nesting, keys, dtypes and values."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and list(a) == list(b), where
+        for key in a:
+            assert_identical(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_identical(x, y, f"{where}.{i}")
+    elif torch.is_tensor(a):
+        assert a.dtype == b.dtype and torch.equal(a, b), f"{where} differs"
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
+# --------------------------------------------------------------------------- the agent on two ranks
+
+def _updates(rank, out):
+    torch.manual_seed(0)
+    agent, obs_space, act_space, config = tiny_agent()
+    distributed.share_module(agent.nets)
+    same = batch(obs_space, act_space, config, 0)
+    for _ in range(UPDATES):
+        agent.update(same)
+    torch.save(agent.state_dict(), out / f"same_{rank}.pt")
+    own = batch(obs_space, act_space, config, 1 + rank)  # each rank its own batches from here on
+    for _ in range(UPDATES):
+        agent.update(own)
+    torch.save(agent.state_dict(), out / f"own_{rank}.pt")
+
+
+def test_two_ranks_hold_the_same_state_and_equal_batches_give_one_process_result(tmp_path):
+    assert launch(_updates, tmp_path) == [0, 0]
+    same = [torch.load(tmp_path / f"same_{r}.pt", weights_only=True) for r in range(2)]
+    own = [torch.load(tmp_path / f"own_{r}.pt", weights_only=True) for r in range(2)]
+    # After updates on different batches: parameters, Adam moments, normaliser and adaptive-scale
+    # statistics, slow critics and counters are the same to the bit on both ranks.
+    assert_identical(own[0], own[1])
+    assert_identical(same[0], same[1])
+
+    torch.manual_seed(0)  # one process on the same batch: the mean of two equal gradients is that gradient
+    agent, obs_space, act_space, config = tiny_agent()
+    for _ in range(UPDATES):
+        agent.update(batch(obs_space, act_space, config, 0))
+    assert_identical(agent.state_dict(), same[0])
+
+    for _ in range(UPDATES):  # alone on rank 0's batches it ends elsewhere: the ranks did average
+        agent.update(batch(obs_space, act_space, config, 1))
+    alone = agent.state_dict()
+    assert not torch.equal(alone["modules"]["wm.heads.reward.layers.0.linear.weight"],
+                           own[0]["modules"]["wm.heads.reward.layers.0.linear.weight"])
+    modules = own[0]["modules"]
+    assert modules["worker.advnorm.step"] == 2 * UPDATES and modules["manager.advnorm.sqs"] > 0
+    adam = own[0]["optimizers"]["wm"]["adam"]["state"][0]
+    assert float(adam["step"]) == 2 * UPDATES and adam["exp_avg_sq"].abs().sum() > 0
+
+
+# --------------------------------------------------------------------------- collectives that cannot finish
+
+def _silent_partner(rank, out):
+    if rank == 1:  # never joins the collective, then leaves
+        time.sleep(4)
+        return
+    start = time.monotonic()
+    try:
+        distributed.any_flags(1)
+    except distributed.PeerLost as error:
+        (out / "error.txt").write_text(f"{time.monotonic() - start:.3f}\n{error}")
+
+
+def _killed_partner(rank, out):
+    distributed.any_flags(0)  # both ranks are up
+    if rank == 1:
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(0.5)
+    start = time.monotonic()
+    try:
+        distributed.mean(torch.ones(3))
+    except distributed.PeerLost as error:
+        (out / "error.txt").write_text(f"{time.monotonic() - start:.3f}\n{error}")
+
+
+def test_a_collective_that_a_rank_never_joins_times_out_with_a_clear_error(tmp_path):
+    assert launch(_silent_partner, tmp_path, timeout=2.0) == [0, 0]
+    seconds, message = (tmp_path / "error.txt").read_text().split("\n", 1)
+    assert 1.5 < float(seconds) < 6.0
+    assert "lost contact with the other ranks while agreeing on the next step" in message
+    assert "did not arrive within dist.timeout (2 s)" in message
+
+
+def test_a_killed_rank_fails_the_others_collective_at_once(tmp_path):
+    assert launch(_killed_partner, tmp_path, timeout=60.0) == [0, -signal.SIGKILL]
+    seconds, message = (tmp_path / "error.txt").read_text().split("\n", 1)
+    assert float(seconds) < 10.0  # far below the timeout: the closed connection tells
+    assert "lost contact with the other ranks while averaging statistics" in message
+
+
+# --------------------------------------------------------------------------- a world of one
+
+def test_a_single_process_is_a_world_of_one_whose_functions_leave_everything_as_it_is(monkeypatch):
+    for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE"):
+        monkeypatch.delenv(name, raising=False)
+    assert distributed.launched() == distributed.World() and not distributed.active()
+    x, y = torch.randn(3), torch.randn(2, 2)
+    assert distributed.mean(x, y) == (x, y)  # the same objects, untouched
+    assert distributed.any_flags(0, 3) == [0, 3] and distributed.all_true(True) and not distributed.all_true(False)
+    assert distributed.gather("a") == ["a"] and distributed.from_lead(lambda: 7) == 7
+    with pytest.raises(KeyError):
+        distributed.raise_if_any(KeyError("own"), "what")
+    assert distributed.rank_seed(5, 0) == 5 and distributed.rank_seed(5, 1) not in (5, distributed.rank_seed(6, 1))
+    assert distributed.rank_device(torch.device("cpu"), distributed.World(0, 2, 0, 2)) == torch.device("cpu")
+
+
+def test_the_launchers_variables_describe_the_world(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    monkeypatch.setenv("RANK", "3")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    assert distributed.launched() == distributed.World(3, 4, 1, 2)
+    monkeypatch.setenv("RANK", "4")
+    with pytest.raises(cfg.ConfigError, match="do not fit WORLD_SIZE 4"):
+        distributed.launched()
+    monkeypatch.setenv("RANK", "x")
+    with pytest.raises(cfg.ConfigError, match="RANK='x' is not an integer"):
+        distributed.launched()
+
+
+def test_the_backend_is_gloo_on_the_cpu_and_nccl_only_with_a_gpu_per_rank(monkeypatch):
+    two_local = distributed.World(1, 2, 1, 2)
+    assert distributed.backend(torch.device("cpu"), "auto", two_local) == "gloo"
+    with pytest.raises(cfg.ConfigError, match="nccl needs CUDA devices"):
+        distributed.backend(torch.device("cpu"), "nccl", two_local)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    own = torch.device("cuda", 1)
+    assert distributed.backend(own, "auto", two_local) == "cpu:gloo,cuda:nccl"
+    assert distributed.backend(own, "gloo", two_local) == "gloo"
+    assert distributed.rank_device(torch.device("cuda"), two_local) == own
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)  # two ranks on one GPU: gloo carries its tensors
+    assert distributed.backend(torch.device("cuda", 0), "auto", two_local) == "gloo"
+    with pytest.raises(cfg.ConfigError, match="one GPU per rank"):
+        distributed.backend(torch.device("cuda", 0), "nccl", two_local)
+
+
+# --------------------------------------------------------------------------- checkpoints of several ranks
+
+class Part:
+    def __init__(self, value=None):
+        self.value = value
+
+    def state_dict(self):
+        return self.value
+
+    def load_state_dict(self, state):
+        self.value = state
+
+
+def test_each_rank_loads_its_own_parts_and_another_world_size_is_refused(tmp_path):
+    saved = {"step": 8, "replay": "rank 0's", "world": {"size": 2, "ranks": [{"replay": "rank 1's"}]}}
+    state = RunState()
+    state.add(step=Part())
+    state.add(replay=Part(), local=True)
+    state.load_state_dict(for_rank(saved, distributed.World(1, 2, 1, 2), tmp_path))
+    assert state.parts["step"].value == 8 and state.parts["replay"].value == "rank 1's"
+    assert for_rank(saved, distributed.World(0, 2, 0, 2), tmp_path)["replay"] == "rank 0's"
+    with pytest.raises(CheckpointMismatch, match="written by a run on 2 processes, and this one has 1"):
+        for_rank(saved, distributed.World(), tmp_path)
+    with pytest.raises(CheckpointMismatch, match="run on 1 process, and this one has 2.*without torchrun"):
+        for_rank({"step": 8}, distributed.World(0, 2, 0, 2), tmp_path)
+
+    checkpoints = CheckpointDir(tmp_path / "checkpoints")
+    checkpoints.save(4, {"step": 4})
+    checkpoints.save(8, saved)
+    with pytest.raises(CheckpointMismatch):  # at once: the older checkpoint is not tried, nothing renamed
+        checkpoints.load_latest(use=lambda found: state.load_state_dict(for_rank(found, distributed.World(),
+                                                                                 tmp_path)))
+    assert [p.name for p in checkpoints.paths()] == ["ckpt_000000000004.pt", "ckpt_000000000008.pt"]
+
+
+# --------------------------------------------------------------------------- two-rank runs of director train
+
+RUN = ["train", "--configs", "pinpad", "debug", "--task", "pinpad_three", "--env.amount", "1",
+       "--train.train_fill", "24", "--train.eval_fill", "24", "--train.train_every", "8", "--train.log_every", "32",
+       "--train.save_every", "32", "--train.video_every", "0",
+       *[arg for key, value in TINY.items() for arg in (f"--{key}", str(value))]]
+
+
+def start_ranks(logdir: pathlib.Path, steps: int, out: pathlib.Path, size: int = 2) -> list[subprocess.Popen]:
+    port = free_port()
+    processes = []
+    for rank in range(size):
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **rank_env(rank, size, port))
+        with open(out / f"rank{rank}.out", "w") as stdout, open(out / f"rank{rank}.err", "w") as stderr:
+            processes.append(subprocess.Popen([sys.executable, "-m", "director", *RUN, "--logdir", str(logdir),
+                                               "--steps", str(steps)], stdout=stdout, stderr=stderr, env=env))
+    return processes
+
+
+def wait_for_checkpoint(logdir: pathlib.Path, processes, out: pathlib.Path, deadline: float = 240.0) -> None:
+    end = time.monotonic() + deadline
+    while not list((logdir / "checkpoints").glob("ckpt_*.pt")):
+        for rank, process in enumerate(processes):
+            assert process.poll() is None, (out / f"rank{rank}.err").read_text()
+        assert time.monotonic() < end, "no checkpoint appeared"
+        time.sleep(0.1)
+
+
+def checkpoint_steps(logdir: pathlib.Path) -> list[int]:
+    return [int(path.stem.split("_")[1]) for path in sorted((logdir / "checkpoints").glob("ckpt_*.pt"))]
+
+
+def test_a_killed_rank_stops_the_run_with_a_clear_error_and_torchrun_resumes_it(tmp_path):
+    logdir = tmp_path / "run"
+    processes = start_ranks(logdir, 100000, tmp_path)
+    try:
+        wait_for_checkpoint(logdir, processes, tmp_path)
+        time.sleep(1.0)
+        processes[1].kill()
+        processes[0].wait(timeout=60)  # no hang: the closed connection ends rank 0's next collective
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait()
+    err = (tmp_path / "rank0.err").read_text()
+    assert processes[0].returncode == 2 and "Traceback" not in err, err
+    assert "error: lost contact with the other ranks" in err and "the same command continues from it" in err
+    last = max(checkpoint_steps(logdir))
+    shards = {rank: len(list((logdir / "replay" / f"rank{rank}").glob("*.npz"))) for rank in range(2)}
+    assert min(shards.values()) > 0
+
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+               "-m", "director", *RUN, "--logdir", str(logdir), "--steps", str(last + 48)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"resumed from ckpt_{last:012d}.pt at step {last:,}" in result.stdout
+    assert result.stdout.count("resumed from") == 1  # rank 1 prints nothing
+    state = torch.load(logdir / "checkpoints" / f"ckpt_{last + 48:012d}.pt", weights_only=True)
+    assert state["step"] == last + 48 and state["world"]["size"] == 2
+    rank1 = state["world"]["ranks"][0]
+    assert set(rank1) == {"random_agent", "replay", "torch_rng", "driver", "episodes", "pending", "cuda_rng"}
+    assert not torch.equal(rank1["torch_rng"], state["torch_rng"])  # each rank its own random streams
+    for rank in range(2):  # both shards were kept and grew
+        assert len(list((logdir / "replay" / f"rank{rank}").glob("*.npz"))) > shards[rank]
+
+    alone = subprocess.run([sys.executable, "-m", "director", *RUN, "--logdir", str(logdir), "--steps",
+                            str(last + 96)], capture_output=True, text=True, timeout=300)
+    assert alone.returncode == 2, alone.stdout + alone.stderr
+    assert "written by a run on 2 processes, and this one has 1" in alone.stderr
+
+
+def test_a_stop_signal_to_one_rank_stops_every_rank_at_the_same_step_with_a_checkpoint(tmp_path):
+    logdir = tmp_path / "run"
+    processes = start_ranks(logdir, 100000, tmp_path)
+    try:
+        wait_for_checkpoint(logdir, processes, tmp_path)
+        time.sleep(1.0)
+        processes[1].send_signal(signal.SIGTERM)
+        codes = [process.wait(timeout=120) for process in processes]
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait()
+    out = (tmp_path / "rank0.out").read_text()
+    assert codes == [130, 130], out + (tmp_path / "rank0.err").read_text() + (tmp_path / "rank1.err").read_text()
+    line = next(line for line in out.splitlines() if "stopped by SIGTERM (sent to another rank) at step" in line)
+    step = int(line.split("at step ")[1].split(";")[0].replace(",", ""))
+    assert max(checkpoint_steps(logdir)) == step and f"ckpt_{step:012d}.pt" in line
+    state = torch.load(logdir / "checkpoints" / f"ckpt_{step:012d}.pt", weights_only=True)
+    assert state["world"]["size"] == 2 and state["step"] == step
