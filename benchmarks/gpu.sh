@@ -8,7 +8,9 @@
 # 1. the CUDA tests (tests/test_cuda.py: the device agrees with the CPU);
 # 2. `director bench` at small, bench_medium and the paper size (the defaults, on Pin Pad Five),
 #    float32 and bf16, eager;
-# 3. the same with compile: true (torch.compile of the RSSM steps and every network), bf16.
+# 3. the same with compile: true (torch.compile of the RSSM steps and every network), bf16;
+# 4. two ranks (docs/distributed.md): the CUDA tests of tests/test_distributed.py (NCCL with a GPU per rank,
+#    gloo when both share one GPU) and benchmarks/scaling.py at small size on 1 and 2 ranks.
 # Each bench prints its s/step, policy ms/call, achieved TFLOP/s and the matmul peak of the same run.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -51,4 +53,8 @@ for precision in bf16 32; do
 done
 bench "medium_bf16_compile" --configs bench_medium --precision bf16 --compile true
 bench "paper_bf16_compile" --configs pinpad --precision bf16 --compile true
+echo "== two ranks: tests/test_distributed.py on CUDA, then benchmarks/scaling.py"
+timeout 240 python -m pytest -q -p no:cacheprovider tests/test_distributed.py -k cuda 2>&1 | tail -3
+timeout 420 python benchmarks/scaling.py --device cuda --ranks 1 2 --steps 6000 --configs pinpad small \
+  --train.train_fill 1000 --train.log_every 500 --env.amount 4 --json "$out/scaling.json" 2>&1 | tail -4
 echo "== figures in $out"

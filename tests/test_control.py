@@ -51,6 +51,18 @@ def test_a_stop_request_saves_only_once_training_began(capsys):
     assert "[train] stopped by SIGTERM" in capsys.readouterr().out
 
 
+def test_on_several_ranks_the_agreed_signal_decides_not_the_own_one():
+    stop = StopSignals()
+    stop.signal = signal.SIGTERM  # arrived after the ranks agreed on no signal: waits for the next agreement
+    stop.raise_if_asked(5, save=None, agreed=0)
+    stop.signal = None
+    with pytest.raises(Interrupted, match=r"stopped by SIGINT \(sent to another rank\) at step 9; saved ckpt"):
+        stop.raise_if_asked(9, save=lambda: "ckpt", agreed=signal.SIGINT)
+    stop.signal = signal.SIGINT
+    with pytest.raises(Interrupted, match="stopped by SIGINT at step 9"):
+        stop.raise_if_asked(9, save=lambda: "ckpt", agreed=signal.SIGINT)
+
+
 def test_signals_are_caught_inside_the_block_and_restored_after():
     before = signal.getsignal(signal.SIGTERM)
     with StopSignals() as stop:

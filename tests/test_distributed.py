@@ -42,21 +42,22 @@ def rank_env(rank: int, size: int, port: int) -> dict[str, str]:
             "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
 
 
-def _as_rank(rank, size, port, timeout, target, args):
+def _as_rank(rank, size, port, timeout, device, target, args):
     os.environ.update(rank_env(rank, size, port))
     torch.set_num_threads(1)
-    distributed.start(distributed.launched(), torch.device("cpu"), "gloo", timeout)
+    where = distributed.launched()
+    distributed.start(where, distributed.rank_device(torch.device(device), where), "auto", timeout)
     try:
         target(rank, *args)
     finally:
         distributed.stop()
 
 
-def launch(target, *args, size=2, timeout=30.0, deadline=120.0) -> list[int]:
+def launch(target, *args, size=2, timeout=30.0, deadline=120.0, device="cpu") -> list[int]:
     """Runs `target(rank, *args)` on every rank of a world of `size` processes; returns their exit codes."""
     context = multiprocessing.get_context("spawn")
     port = free_port()
-    processes = [context.Process(target=_as_rank, args=(rank, size, port, timeout, target, args))
+    processes = [context.Process(target=_as_rank, args=(rank, size, port, timeout, device, target, args))
                  for rank in range(size)]
     for process in processes:
         process.start()
@@ -70,12 +71,13 @@ def launch(target, *args, size=2, timeout=30.0, deadline=120.0) -> list[int]:
     return [process.exitcode for process in processes]
 
 
-def tiny_agent():
-    config = cfg.build(["pinpad", "debug"], TINY)
+def tiny_agent(device="cpu", precision="32"):
+    config = cfg.build(["pinpad", "debug"], {**TINY, "device": device, "precision": precision})
     env = make_env(config.task, length=config.env.length)
     obs_space, act_space = env.observation_space, ActionSpace(env.action_space)
     env.close()
-    return make_agent(config, obs_space, act_space, torch.device("cpu")), obs_space, act_space, config
+    device = distributed.rank_device(torch.device(device), distributed.world())
+    return make_agent(config, obs_space, act_space, device), obs_space, act_space, config
 
 
 def batch(obs_space, act_space, config, seed):
@@ -101,18 +103,18 @@ def assert_identical(a, b, where="state"):
 
 # --------------------------------------------------------------------------- the agent on two ranks
 
-def _updates(rank, out):
+def _updates(rank, out, device="cpu", precision="32"):
     torch.manual_seed(0)
-    agent, obs_space, act_space, config = tiny_agent()
+    agent, obs_space, act_space, config = tiny_agent(device, precision)
     distributed.share_module(agent.nets)
     same = batch(obs_space, act_space, config, 0)
     for _ in range(UPDATES):
         agent.update(same)
-    torch.save(agent.state_dict(), out / f"same_{rank}.pt")
+    torch.save(distributed.to_cpu(agent.state_dict()), out / f"same_{rank}.pt")
     own = batch(obs_space, act_space, config, 1 + rank)  # each rank its own batches from here on
     for _ in range(UPDATES):
         agent.update(own)
-    torch.save(agent.state_dict(), out / f"own_{rank}.pt")
+    torch.save(distributed.to_cpu(agent.state_dict()), out / f"own_{rank}.pt")
 
 
 def test_two_ranks_hold_the_same_state_and_equal_batches_give_one_process_result(tmp_path):
@@ -139,6 +141,16 @@ def test_two_ranks_hold_the_same_state_and_equal_batches_give_one_process_result
     assert modules["worker.advnorm.step"] == 2 * UPDATES and modules["manager.advnorm.sqs"] > 0
     adam = own[0]["optimizers"]["wm"]["adam"]["state"][0]
     assert float(adam["step"]) == 2 * UPDATES and adam["exp_avg_sq"].abs().sum() > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("precision", ["32", "bf16"])
+def test_two_ranks_on_cuda_hold_the_same_state(tmp_path, precision):
+    """One GPU: both ranks on it, gloo carries the CUDA tensors; a GPU per rank: NCCL (benchmarks/gpu.sh)."""
+    assert launch(_updates, tmp_path, "cuda", precision, device="cuda") == [0, 0]
+    for phase in ("same", "own"):
+        states = [torch.load(tmp_path / f"{phase}_{r}.pt", weights_only=True) for r in range(2)]
+        assert_identical(states[0], states[1])
 
 
 # --------------------------------------------------------------------------- collectives that cannot finish
