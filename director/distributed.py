@@ -154,6 +154,12 @@ def stop() -> None:
     _world = World()
 
 
+def forwarded_signals() -> bool:
+    """Whether a launcher passes its signals on to this process: torchrun does (Ctrl-C then reaches each
+    rank twice, from the terminal and from torchrun), and kills the ranks that do not stop in time."""
+    return active() or "TORCHELASTIC_RUN_ID" in os.environ
+
+
 def quiet_unless_lead() -> None:
     """Sends the standard output of every rank but the lead to /dev/null (warnings and errors stay)."""
     if launched().rank > 0:

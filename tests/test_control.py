@@ -63,6 +63,17 @@ def test_on_several_ranks_the_agreed_signal_decides_not_the_own_one():
         stop.raise_if_asked(9, save=lambda: "ckpt", agreed=signal.SIGINT)
 
 
+def test_a_repeated_signal_interrupts_at_once_unless_a_launcher_forwards_signals():
+    with StopSignals() as stop:
+        signal.raise_signal(signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    with StopSignals(repeated=False) as stop:  # torchrun: Ctrl-C arrives twice, the step still ends whole
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)
+        assert stop.signal == signal.SIGINT
+
+
 def test_signals_are_caught_inside_the_block_and_restored_after():
     before = signal.getsignal(signal.SIGTERM)
     with StopSignals() as stop:

@@ -89,13 +89,16 @@ class Interrupted(KeyboardInterrupt):
 class StopSignals:
     """Within `with`, the first SIGINT/SIGTERM only sets `signal`; the loop stops at the next whole step.
 
-    A second SIGINT interrupts at once. Handlers are installed only in the main thread.
+    A second signal interrupts at once, unless `repeated` is False: under torchrun, which passes the
+    signals it receives on to its ranks (so Ctrl-C reaches each rank twice) and kills them itself when
+    they take too long. Handlers are installed only in the main thread.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self):
+    def __init__(self, repeated: bool = True):
         self.signal: int | None = None
+        self.repeated = repeated
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopSignals:
@@ -133,6 +136,9 @@ class StopSignals:
 
     def _handle(self, number: int, frame) -> None:
         if self.signal is not None:
-            raise KeyboardInterrupt
+            if self.repeated:
+                raise KeyboardInterrupt
+            return
         self.signal = number
-        say(f"\n[train] {signal.Signals(number).name}: stopping after this step (Ctrl-C again: at once)")
+        hint = " (Ctrl-C again: at once)" if self.repeated else ""
+        say(f"\n[train] {signal.Signals(number).name}: stopping after this step{hint}")

@@ -103,7 +103,7 @@ class Trainer:
         An env that fails for good (EnvFailed) stops the run with a checkpoint once training began.
         On several ranks, a rank that stops answering stops the others with PeerLost.
         """
-        with StopSignals() as self._stop:
+        with StopSignals(repeated=not distributed.forwarded_signals()) as self._stop:
             try:
                 self._phases()
             except distributed.PeerLost as error:
