@@ -21,6 +21,7 @@ import contextlib
 import dataclasses
 import datetime
 import os
+import pickle
 import sys
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
@@ -278,13 +279,21 @@ def from_lead(produce: Callable[[], T]) -> T:
         try:
             outcome[0] = (True, produce())
         except Exception as error:  # sent to the other ranks, raised again here below
-            outcome[0] = (False, error)
+            outcome[0] = (False, error if _picklable(error) else RuntimeError(f"{type(error).__name__}: {error}"))
     with _collective("waiting for rank 0"):
         dist.broadcast_object_list(outcome, src=0)
     done, value = outcome[0]
     if not done:
         raise value
     return value
+
+
+def _picklable(value: Any) -> bool:
+    try:
+        pickle.loads(pickle.dumps(value))
+    except Exception:  # pickling raises many types
+        return False
+    return True
 
 
 def raise_if_any(error: BaseException | None, what: str) -> None:
