@@ -5,9 +5,18 @@ to `size`; any other Box becomes the float32 vector `vector`; a Dict keeps its
 keys with the same rules per entry. Actions: Discrete(n) (any start) or a Box
 normalised to [-1, 1]. Other spaces raise EnvError. `repeat` > 1 repeats
 actions with summed rewards. The env's own time limit, if registered, stays.
+
+`gym:mymodule:MyEnv-v0` imports `mymodule` (from the working directory too), which
+registers `MyEnv-v0`; `adapt(env)` wraps an env built by the user's own code
+(the Python API's `env_fn`). docs/custom_envs.md shows all three.
 """
 
 from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -19,10 +28,11 @@ TASKS = ("gym:CartPole-v1",)  # an example: any registered id works
 PATTERN = r"gym:.+"
 
 
-class ShiftDiscrete(gym.ActionWrapper):
+class ShiftDiscrete(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """Discrete(n, start=s) seen as Discrete(n) starting at 0."""
 
     def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
         super().__init__(env)
         self._start = int(env.action_space.start)
         self.action_space = gym.spaces.Discrete(int(env.action_space.n))
@@ -49,6 +59,20 @@ def adapt(env: gym.Env, size=(64, 64), repeat: int = 1) -> gym.Env:
 
 def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None) -> gym.Env:
     """`gym:<id>` for an id in Gymnasium's registry (ALE ids work when ale-py is installed)."""
+    return SeedFirstReset(adapt(make_raw(task), size, repeat), seed)
+
+
+def make_custom(task: str, env_fn: Callable[[], gym.Env] | None = None, size=(64, 64), repeat: int = 1,
+                seed: int | None = None) -> gym.Env:
+    """`custom:<name>`: the env that the Python API's `env_fn` returns, adapted like a `gym:` env."""
+    if env_fn is None:
+        raise EnvError(f"task '{task}' is built by the env_fn it was trained with; pass it again "
+                       f"(director.load(logdir, env_fn=...) or director.train(env_fn=...))")
+    return SeedFirstReset(adapt(env_fn(), size, repeat), seed)
+
+
+def make_raw(task: str) -> gym.Env:
+    """The Gymnasium env of `gym:<id>` as `gym.make` returns it, before `adapt`."""
     env_id = task[len("gym:"):]
     if env_id.startswith("ALE/"):
         try:
@@ -56,8 +80,58 @@ def make(task: str, size=(64, 64), repeat: int = 1, seed: int | None = None) -> 
             gym.register_envs(ale_py)
         except ImportError:
             raise EnvError(f"'{task}' needs ale-py: install the 'atari' extra") from None
+    if ":" in env_id:  # `module:Id` imports the module that registers Id; look in the working directory too
+        importable_working_directory()
     try:
         env = gym.make(env_id)
     except gym.error.Error as error:
         raise EnvError(f"cannot make Gymnasium env '{env_id}': {error}") from None
-    return SeedFirstReset(adapt(env, size, repeat), seed)
+    except ModuleNotFoundError:
+        raise EnvError(f"cannot make Gymnasium env '{env_id}': no module '{env_id.split(':')[0]}' in the working "
+                       f"directory {os.getcwd()} or on the Python path") from None
+    return env
+
+
+class SpacesOnly(gym.Env):
+    """An env that only has spaces: `adapt` wraps it to convert single observations and actions."""
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space):
+        self.observation_space, self.action_space = observation_space, action_space
+
+
+class Adapter:
+    """What `adapt` does to one observation and one action, for acting on a user's own env.
+
+    `observation(raw)` is the raw env's observation in the registry's layout; `action(a)` turns an
+    action of the adapted space (an index, or a vector in [-1, 1]) into one the raw env takes.
+    """
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space, size=(64, 64)):
+        env = adapt(SpacesOnly(observation_space, action_space), size)
+        self.observation_space, self.action_space = env.observation_space, env.action_space
+        self.wrappers = []  # outermost first
+        while isinstance(env, gym.Wrapper):
+            self.wrappers.append(env)
+            env = env.env
+
+    def observation(self, raw: Any) -> dict[str, np.ndarray]:
+        for wrapper in reversed(self.wrappers):
+            if isinstance(wrapper, gym.ObservationWrapper):
+                raw = wrapper.observation(raw)
+        return raw
+
+    def action(self, action: Any) -> Any:
+        for wrapper in self.wrappers:
+            if isinstance(wrapper, gym.ActionWrapper):
+                action = wrapper.action(action)
+        return action
+
+
+def importable_working_directory() -> None:
+    """Puts the working directory on `sys.path`, as `python -m` does, so `gym:mymodule:MyEnv-v0` finds mymodule.py.
+
+    A console script such as `director` does not have it there; env worker processes call this too.
+    """
+    cwd = os.getcwd()
+    if cwd not in sys.path and "" not in sys.path:
+        sys.path.insert(0, cwd)

@@ -127,13 +127,21 @@ def _no_checkpoint(logdir: pathlib.Path) -> ckpt.CheckpointError:
                                 f"(director train --logdir {logdir}) or pass --checkpoint FILE")
 
 
-def run_episodes(agent, driver, episodes: int, video_key: str | None) -> list[dict[str, Any]]:
-    """Runs `episodes` episodes with mode actions; returns them in order of completion."""
+def run_episodes(agent, driver, episodes: int, video_key: str | None, report=None) -> list[dict[str, Any]]:
+    """Runs `episodes` episodes with mode actions; returns them in order of completion.
+
+    `report(text)`, when given, gets a line per finished episode.
+    """
     collector = EpisodeCollector(split_quota(episodes, len(driver)), video_key)
 
     def act(obs, state):
         outputs, state = agent.policy(obs, state, "eval", video=video_key is not None)
+        done = len(collector.episodes)
         collector.add(obs, outputs)
+        for index, episode in enumerate(collector.episodes[done:], done + 1):
+            if report is not None:
+                report(f"[eval] episode {index}/{episodes}: return {episode['return']:.4g}, "
+                       f"length {episode['length']}")
         return outputs["action"], state
 
     driver.reset()
@@ -203,7 +211,8 @@ def _evaluate(args: argparse.Namespace, device: torch.device, out: pathlib.Path,
         key = keys[0] if args.video and keys else None
         if args.video and key is None:
             print(f"[eval] the env has none of the video keys {config.train.log_keys_video}; no video")
-        episodes = run_episodes(agent, driver, args.episodes, key)
+        print(f"[eval] {args.episodes} episodes of {config.task} with {path.name} (step {step:,})", flush=True)
+        episodes = run_episodes(agent, driver, args.episodes, key, report=lambda text: print(text, flush=True))
     finally:
         driver.close()
     returns = [e["return"] for e in episodes]

@@ -29,12 +29,13 @@ import torch
 from director import checkpoint as ckpt
 from director import distributed
 from director.agent import Agent
-from director.logger import Logger
+from director.logger import Logger, to_scalar
 from director.replay import Replay
-from director.run.control import Clocks, Rate, Settings, StopSignals
+from director.run.control import Clocks, Rate, Settings, StopSignals, Timer
 from director.run.driver import Driver, EnvFailed
-from director.run.episodes import EpisodeStats, VideoRecorder
+from director.run.episodes import EpisodeLengths, EpisodeStats, VideoRecorder
 from director.run.learner import Learner, TrainingDiverged
+from director.run.progress import ProgressBar
 from director.run.state import (
     Attribute,
     CudaRNG,
@@ -63,7 +64,8 @@ class Phase:
 class Trainer:
     def __init__(self, agent: Agent, random_agent: Agent, replay: Replay, driver: Driver, logger: Logger,
                  checkpoints: ckpt.CheckpointDir, settings: Settings, episodes: EpisodeStats,
-                 eval_replay: Replay | None = None, device: str | torch.device = "cpu", config: dict | None = None):
+                 eval_replay: Replay | None = None, device: str | torch.device = "cpu", config: dict | None = None,
+                 task: str = "the task"):
         self.agent, self.random_agent, self.replay, self.eval_replay = agent, random_agent, replay, eval_replay
         self.driver, self.logger, self.checkpoints, self.settings = driver, logger, checkpoints, settings
         self.episodes, self.device = episodes, device
@@ -73,13 +75,17 @@ class Trainer:
         self.step, self.logged_step = 0, -1  # env steps (summed over envs and ranks), the step of the last log line
         self.clocks = Clocks(train=s.train_every, log=s.log_every, save=s.save_every, video=s.video_every,
                              report=s.report_every or s.log_every)
+        self.log_timer, self.save_timer = Timer(s.log_seconds), Timer(s.save_seconds)  # besides the step clocks
+        self._fired: dict[str, bool] | None = None  # on several ranks: the lead's timers, as agreed at this step
+        self.progress = ProgressBar(s.steps, enabled=False)
         self.videos = VideoRecorder(s.log_keys_video)
         self.pending = PendingMetrics()
         self.phase: Phase | None = None
         self.restored: pathlib.Path | bool | None = None  # the checkpoint restored, False: none, None: not yet
         self._rate = Rate()
         self._record = [self._count, replay.add, self._add_episode]  # per transition while the replay fills
-        self._periodic = [self._video_if_due, self._log_if_due]
+        self._lengths = EpisodeLengths(replay.chunk, task)  # the prefills stop early when episodes are too short
+        self._periodic = [self._video_if_due, self._log_if_due, self._show_progress]
         driver.on_step(lambda transition, worker: [f(transition, worker) for f in self.phase.on_transition])
         self.state = RunState()
         # In the order of earlier versions' checkpoints; `local`: each rank's own.
@@ -117,10 +123,14 @@ class Trainer:
         episodes, steps = map(sum, zip(*distributed.all_gather((self.replay.episodes, self.replay.steps))))
         print(f"[train] replay holds {episodes} episodes, {steps:,} steps"
               + (f" in {self.world.size} shards" if self.world.size > 1 else ""))
-        self._eval_prefill()
-        if not resumed or not self._replays_ready():
-            self._prefill()
-        self._train()
+        self.progress = ProgressBar(self.settings.steps, self.step, self.settings.progress and self.world.lead)
+        try:
+            self._eval_prefill()
+            if not resumed or not self._replays_ready():
+                self._prefill()
+            self._train()
+        finally:
+            self.progress.close()
         if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
             self._log(report=True)
         self.save()
@@ -150,8 +160,9 @@ class Trainer:
             return len(steps) >= fill and replay.episodes > 0
 
         self.driver.reset()
-        self._run(Phase("eval prefill", self.random_agent, [replay.add, lambda t, worker: steps.append(worker)],
-                        [], done, together=False))  # the lead's alone: the other ranks have no eval replay
+        self._run(Phase("eval prefill", self.random_agent,
+                        [replay.add, self._lengths.add, lambda t, worker: steps.append(worker)],
+                        [self._lengths.check], done, together=False))  # the lead's alone: no other rank has one
         self.driver.reset()  # the train replay starts from fresh episodes
 
     def _prefill(self) -> None:
@@ -159,7 +170,8 @@ class Trainer:
         s = self.settings
         if self.step < s.train_fill or not self._replays_ready():
             print(f"[train] prefilling the replay with the random agent ({s.train_fill:,} steps)")
-            self._run(Phase("prefill", self.random_agent, self._record, self._periodic,
+            self._run(Phase("prefill", self.random_agent, self._record + [self._lengths.add],
+                            self._periodic + [self._lengths.check],
                             lambda: self.step >= s.steps or (self.step >= s.train_fill and self._replays_ready())))
         for _ in range(s.pretrain if self._replays_ready() else 0):
             self._update()
@@ -173,6 +185,7 @@ class Trainer:
 
     def _run(self, phase: Phase) -> None:
         self.phase = phase
+        self.progress.phase(phase.name)
 
         def act(obs, state):
             outputs, state = phase.agent.policy(obs, state, "train", video=self.videos.recording(obs))
@@ -181,6 +194,7 @@ class Trainer:
             return outputs["action"], state
 
         together = phase.together and distributed.active()
+        self._fired = None
         while not phase.done():
             failure = None
             if not together:
@@ -192,19 +206,24 @@ class Trainer:
                     raise self._env_failed(error, phase) from error
                 failure = error
             if together:  # before the callbacks: their updates are collectives
-                self._agree(phase, failure)
+                self._fired = self._agree(phase, failure)
             self.driver.emit(transitions)
             for hook in phase.after_step:
                 hook()
 
-    def _agree(self, phase: Phase, failure: EnvFailed | None) -> None:
-        """All ranks stop together when one was sent a stop signal or lost an env for good."""
-        signal, failed = distributed.any_flags(self._stop.signal or 0, failure is not None)
+    def _agree(self, phase: Phase, failure: EnvFailed | None) -> dict[str, bool]:
+        """All ranks stop together when one was sent a stop signal or lost an env for good, and log or save
+        together when the lead's wall-clock timers fire; returns which timers fired."""
+        lead = self.world.lead
+        signal, failed, log, save = distributed.any_flags(
+            self._stop.signal or 0, int(failure is not None), int(lead and self.log_timer()),
+            int(lead and phase.training and self.save_timer()))
         if failed:
             messages = distributed.all_gather(None if failure is None else str(failure))
             error = EnvFailed("; ".join(f"rank {rank}: {text}" for rank, text in enumerate(messages) if text))
             raise self._env_failed(error, phase) from failure
         self._stop.raise_if_asked(self.step, self._save_and_flush if phase.training else None, agreed=signal)
+        return {"log": bool(log), "save": bool(save)}
 
     def _env_failed(self, error: EnvFailed, phase: Phase) -> EnvFailed:
         """The error to stop with after an env failed for good: with a checkpoint once training began."""
@@ -218,7 +237,9 @@ class Trainer:
         self.step += self.world.size  # every rank takes this step with its own envs
 
     def _add_episode(self, transition: dict, worker: int) -> None:
-        self.pending.add(self.episodes.add(transition, worker) or {})
+        metrics = self.episodes.add(transition, worker) or {}
+        self.pending.add(metrics)
+        self.progress.note(metrics)
 
     def _update_if_due(self, transition: dict, worker: int) -> None:
         if self.clocks["train"](self.step):
@@ -226,7 +247,10 @@ class Trainer:
                 self._update()
 
     def _update(self) -> None:
-        self.pending.add(self.learner.update(), "train/")
+        metrics = {f"train/{k}": v for k, v in self.learner.update().items()}
+        self.pending.add(metrics)
+        self.progress.note({"train/updates": self.learner.updates,
+                            "train/model_loss_mean": to_scalar(metrics.get("train/model_loss_mean"))})
         name = self.learner.diverged()
         if name:
             path = self.save()
@@ -239,12 +263,20 @@ class Trainer:
             self.videos.wanted = True
 
     def _log_if_due(self) -> None:
-        if self.clocks["log"](self.step):
+        if self.clocks["log"](self.step) or self._timer_fired("log", self.log_timer):
+            self.log_timer.restart()
             self._log()
 
     def _save_if_due(self) -> None:
-        if self.clocks["save"](self.step):
+        if self.clocks["save"](self.step) or self._timer_fired("save", self.save_timer):
+            self.save_timer.restart()
             self.save()
+
+    def _timer_fired(self, name: str, timer: Timer) -> bool:
+        return timer() if self._fired is None else self._fired[name]
+
+    def _show_progress(self) -> None:
+        self.progress.update(self.step)
 
     def _log(self, report: bool = False) -> None:
         """Logs the metrics since the last call (of every rank); agent reports when due (or `report`)."""
