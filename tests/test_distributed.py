@@ -275,10 +275,11 @@ def test_each_rank_loads_its_own_parts_and_another_world_size_is_refused(tmp_pat
 
 
 # --------------------------------------------------------------------------- two-rank runs of director train
+# (with wall-clock log and save timers too: the ranks must log and save at the same steps)
 
 RUN = ["train", "--configs", "pinpad", "debug", "--task", "pinpad_three", "--env.amount", "1",
        "--train.train_fill", "24", "--train.eval_fill", "24", "--train.train_every", "8", "--train.log_every", "32",
-       "--train.save_every", "32", "--train.video_every", "0",
+       "--train.save_every", "32", "--train.video_every", "0", "--train.log_seconds", "1", "--train.save_seconds", "2",
        *[arg for key, value in TINY.items() for arg in (f"--{key}", str(value))]]
 
 
