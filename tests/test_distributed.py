@@ -4,6 +4,7 @@ The ranks are separate processes that join one world through the environment var
 a test that kills one rank starts them itself, so no launcher stops the other before it can report.
 """
 
+import contextlib
 import multiprocessing
 import os
 import pathlib
@@ -16,6 +17,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from test_crash import assert_same  # equal to the bit
 
 from director import bench, distributed
 from director import config as cfg
@@ -85,22 +87,6 @@ def batch(obs_space, act_space, config, seed):
     return bench.synthetic_batch(obs_space, act_space, config.batch_size, config.replay.chunk, rng)
 
 
-def assert_identical(a, b, where="state"):
-    """Equal to the bit: the same nesting, keys, dtypes and values."""
-    if isinstance(a, dict):
-        assert isinstance(b, dict) and list(a) == list(b), where
-        for key in a:
-            assert_identical(a[key], b[key], f"{where}.{key}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b)):
-            assert_identical(x, y, f"{where}.{i}")
-    elif torch.is_tensor(a):
-        assert a.dtype == b.dtype and torch.equal(a, b), f"{where} differs"
-    else:
-        assert a == b, f"{where}: {a!r} != {b!r}"
-
-
 # --------------------------------------------------------------------------- the agent on two ranks
 
 def _updates(rank, out, device="cpu", precision="32"):
@@ -123,14 +109,14 @@ def test_two_ranks_hold_the_same_state_and_equal_batches_give_one_process_result
     own = [torch.load(tmp_path / f"own_{r}.pt", weights_only=True) for r in range(2)]
     # After updates on different batches: parameters, Adam moments, normaliser and adaptive-scale
     # statistics, slow critics and counters are the same to the bit on both ranks.
-    assert_identical(own[0], own[1])
-    assert_identical(same[0], same[1])
+    assert_same(own[0], own[1])
+    assert_same(same[0], same[1])
 
     torch.manual_seed(0)  # one process on the same batch: the mean of two equal gradients is that gradient
     agent, obs_space, act_space, config = tiny_agent()
     for _ in range(UPDATES):
         agent.update(batch(obs_space, act_space, config, 0))
-    assert_identical(agent.state_dict(), same[0])
+    assert_same(agent.state_dict(), same[0])
 
     for _ in range(UPDATES):  # alone on rank 0's batches it ends elsewhere: the ranks did average
         agent.update(batch(obs_space, act_space, config, 1))
@@ -150,7 +136,7 @@ def test_two_ranks_on_cuda_hold_the_same_state(tmp_path, precision):
     assert launch(_updates, tmp_path, "cuda", precision, device="cuda") == [0, 0]
     for phase in ("same", "own"):
         states = [torch.load(tmp_path / f"{phase}_{r}.pt", weights_only=True) for r in range(2)]
-        assert_identical(states[0], states[1])
+        assert_same(states[0], states[1])
 
 
 # --------------------------------------------------------------------------- collectives that cannot finish
@@ -284,6 +270,7 @@ RUN = ["train", "--configs", "pinpad", "debug", "--task", "pinpad_three", "--env
 
 
 def start_ranks(logdir: pathlib.Path, steps: int, out: pathlib.Path, size: int = 2) -> list[subprocess.Popen]:
+    """`director train` on each rank of a world of `size`, started as torchrun would, output in `out`."""
     port = free_port()
     processes = []
     for rank in range(size):
@@ -294,13 +281,23 @@ def start_ranks(logdir: pathlib.Path, steps: int, out: pathlib.Path, size: int =
     return processes
 
 
-def wait_for_checkpoint(logdir: pathlib.Path, processes, out: pathlib.Path, deadline: float = 240.0) -> None:
-    end = time.monotonic() + deadline
-    while not list((logdir / "checkpoints").glob("ckpt_*.pt")):
-        for rank, process in enumerate(processes):
-            assert process.poll() is None, (out / f"rank{rank}.err").read_text()
-        assert time.monotonic() < end, "no checkpoint appeared"
-        time.sleep(0.1)
+@contextlib.contextmanager
+def training_ranks(logdir: pathlib.Path, out: pathlib.Path, deadline: float = 240.0):
+    """Two ranks of a long run, yielded a second after the first checkpoint; both are gone after the block."""
+    processes = start_ranks(logdir, 100000, out)
+    try:
+        end = time.monotonic() + deadline
+        while not list((logdir / "checkpoints").glob("ckpt_*.pt")):
+            for rank, process in enumerate(processes):
+                assert process.poll() is None, (out / f"rank{rank}.err").read_text()
+            assert time.monotonic() < end, "no checkpoint appeared"
+            time.sleep(0.1)
+        time.sleep(1.0)
+        yield processes
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait()
 
 
 def checkpoint_steps(logdir: pathlib.Path) -> list[int]:
@@ -309,16 +306,9 @@ def checkpoint_steps(logdir: pathlib.Path) -> list[int]:
 
 def test_a_killed_rank_stops_the_run_with_a_clear_error_and_torchrun_resumes_it(tmp_path):
     logdir = tmp_path / "run"
-    processes = start_ranks(logdir, 100000, tmp_path)
-    try:
-        wait_for_checkpoint(logdir, processes, tmp_path)
-        time.sleep(1.0)
+    with training_ranks(logdir, tmp_path) as processes:
         processes[1].kill()
         processes[0].wait(timeout=60)  # no hang: the closed connection ends rank 0's next collective
-    finally:
-        for process in processes:
-            process.kill()
-            process.wait()
     err = (tmp_path / "rank0.err").read_text()
     assert processes[0].returncode == 2 and "Traceback" not in err, err
     assert "error: lost contact with the other ranks" in err and "the same command continues from it" in err
@@ -349,16 +339,9 @@ def test_a_killed_rank_stops_the_run_with_a_clear_error_and_torchrun_resumes_it(
 
 def test_a_stop_signal_to_one_rank_stops_every_rank_at_the_same_step_with_a_checkpoint(tmp_path):
     logdir = tmp_path / "run"
-    processes = start_ranks(logdir, 100000, tmp_path)
-    try:
-        wait_for_checkpoint(logdir, processes, tmp_path)
-        time.sleep(1.0)
+    with training_ranks(logdir, tmp_path) as processes:
         processes[1].send_signal(signal.SIGTERM)
         codes = [process.wait(timeout=120) for process in processes]
-    finally:
-        for process in processes:
-            process.kill()
-            process.wait()
     out = (tmp_path / "rank0.out").read_text()
     assert codes == [130, 130], out + (tmp_path / "rank0.err").read_text() + (tmp_path / "rank1.err").read_text()
     line = next(line for line in out.splitlines() if "stopped by SIGTERM (sent to another rank) at step" in line)
