@@ -23,6 +23,7 @@ from director import bench, distributed
 from director import config as cfg
 from director.checkpoint import CheckpointDir, CheckpointMismatch
 from director.envs import make_env
+from director.lock import LogdirLocked
 from director.run.build import make_agent
 from director.run.state import RunState, for_rank
 from director.spaces import ActionSpace
@@ -177,6 +178,30 @@ def test_a_killed_rank_fails_the_others_collective_at_once(tmp_path):
     seconds, message = (tmp_path / "error.txt").read_text().split("\n", 1)
     assert float(seconds) < 10.0  # far below the timeout: the closed connection tells
     assert "lost contact with the other ranks while averaging statistics" in message
+
+
+def _agreement(rank, out):
+    def locked():
+        (out / f"ran_{rank}").touch()
+        raise LogdirLocked("the logdir X is in use by process 1")
+
+    found = []
+    for attempt in (lambda: distributed.from_lead(locked),
+                    lambda: distributed.check_same({"seed": rank, "task": "t"}, "config")):
+        try:
+            attempt()
+        except (LogdirLocked, distributed.ConfigMismatch) as error:
+            found.append(f"{type(error).__name__}: {error}")
+    (out / f"errors_{rank}.txt").write_text("\n".join(found))
+
+
+def test_what_the_lead_meets_and_a_rank_with_another_config_stop_every_rank_alike(tmp_path):
+    assert launch(_agreement, tmp_path) == [0, 0]
+    assert (tmp_path / "ran_0").exists() and not (tmp_path / "ran_1").exists()
+    for rank in range(2):
+        locked, mismatch = (tmp_path / f"errors_{rank}.txt").read_text().splitlines()
+        assert locked == "LogdirLocked: the logdir X is in use by process 1"  # raised by the lead, sent to all
+        assert mismatch.startswith("ConfigMismatch") and "differs from rank 0's in seed" in mismatch
 
 
 # --------------------------------------------------------------------------- a world of one
