@@ -294,15 +294,16 @@ RUN = ["train", "--configs", "pinpad", "debug", "--task", "pinpad_three", "--env
        *[arg for key, value in TINY.items() for arg in (f"--{key}", str(value))]]
 
 
-def start_ranks(logdir: pathlib.Path, steps: int, out: pathlib.Path, size: int = 2) -> list[subprocess.Popen]:
+def start_ranks(logdir: pathlib.Path, steps: int, out: pathlib.Path, size: int = 2, run=RUN) -> list[subprocess.Popen]:
     """`director train` on each rank of a world of `size`, started as torchrun would, output in `out`."""
     port = free_port()
     processes = []
     for rank in range(size):
         env = dict(os.environ, PYTHONUNBUFFERED="1", **rank_env(rank, size, port))
         with open(out / f"rank{rank}.out", "w") as stdout, open(out / f"rank{rank}.err", "w") as stderr:
-            processes.append(subprocess.Popen([sys.executable, "-m", "director", *RUN, "--logdir", str(logdir),
-                                               "--steps", str(steps)], stdout=stdout, stderr=stderr, env=env))
+            processes.append(subprocess.Popen([sys.executable, "-m", "director", *run, "--logdir", str(logdir),
+                                               "--steps", str(steps)], stdout=stdout, stderr=stderr, env=env,
+                                              cwd=out))
     return processes
 
 
@@ -373,4 +374,52 @@ def test_a_stop_signal_to_one_rank_stops_every_rank_at_the_same_step_with_a_chec
     step = int(line.split("at step ")[1].split(";")[0].replace(",", ""))
     assert max(checkpoint_steps(logdir)) == step and f"ckpt_{step:012d}.pt" in line
     state = torch.load(logdir / "checkpoints" / f"ckpt_{step:012d}.pt", weights_only=True)
+    assert state["world"]["size"] == 2 and state["step"] == step
+
+
+RANK_FAILS = """
+import os
+import gymnasium as gym
+import numpy as np
+
+
+class RankFails(gym.Env):
+    \"\"\"Episodes of 10 steps; the env of rank 1 raises at its 60th step.\"\"\"
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+    taken = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        RankFails.taken += 1
+        if os.environ["RANK"] == "1" and RankFails.taken >= 60:
+            raise RuntimeError("the env of rank 1 broke")
+        return np.zeros(2, np.float32), 0.0, False, self.t >= 10, {}
+
+
+gym.register("RankFails-v0", entry_point=RankFails)
+"""
+
+
+def test_an_env_that_fails_on_one_rank_stops_every_rank_at_the_same_step_with_a_checkpoint(tmp_path):
+    (tmp_path / "rank_fails.py").write_text(RANK_FAILS)
+    run = ["train", "--configs", "debug", "--agent", "random", "--task", "gym:rank_fails:RankFails-v0",
+           "--env.amount", "1", "--replay.chunk", "6", "--train.train_fill", "24", "--train.eval_fill", "0",
+           "--train.save_every", "1000", "--device", "cpu"]
+    processes = start_ranks(tmp_path / "run", 100000, tmp_path, run=run)
+    codes = [process.wait(timeout=120) for process in processes]
+    errors = [(tmp_path / f"rank{rank}.err").read_text() for rank in range(2)]
+    assert codes == [2, 2], errors
+    line = errors[0].strip().splitlines()[-1]
+    assert line.startswith("error: rank 1: env 0 crashed") and "the env of rank 1 broke" in line, errors
+    step = int(line.split("stopped at step ")[1].split(" ")[0].replace(",", ""))
+    # Before rank 1's 60th env step each rank took 65 transitions (6 resets, 59 steps), counted for both ranks.
+    assert step == 2 * 65 and f"ckpt_{step:012d}.pt" in line
+    state = torch.load(tmp_path / "run" / "checkpoints" / f"ckpt_{step:012d}.pt", weights_only=True)
     assert state["world"]["size"] == 2 and state["step"] == step
