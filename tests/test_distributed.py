@@ -130,11 +130,15 @@ def test_two_ranks_hold_the_same_state_and_equal_batches_give_one_process_result
     assert float(adam["step"]) == 2 * UPDATES and adam["exp_avg_sq"].abs().sum() > 0
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("precision", ["32", "bf16"])
-def test_two_ranks_on_cuda_hold_the_same_state(tmp_path, precision):
-    """One GPU: both ranks on it, gloo carries the CUDA tensors; a GPU per rank: NCCL (benchmarks/gpu.sh)."""
-    assert launch(_updates, tmp_path, "cuda", precision, device="cuda") == [0, 0]
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+@pytest.mark.parametrize("device, precision", [("cpu", "bf16"), pytest.param("cuda", "32", marks=CUDA),
+                                               pytest.param("cuda", "bf16", marks=CUDA)])
+def test_two_ranks_hold_the_same_state_in_bf16_and_on_cuda(tmp_path, device, precision):
+    """On CUDA with one GPU both ranks share it (gloo carries the CUDA tensors); with a GPU per rank, NCCL.
+    benchmarks/gpu.sh runs the CUDA cases."""
+    assert launch(_updates, tmp_path, device, precision, device=device) == [0, 0]
     for phase in ("same", "own"):
         states = [torch.load(tmp_path / f"{phase}_{r}.pt", weights_only=True) for r in range(2)]
         assert_same(states[0], states[1])

@@ -280,15 +280,16 @@ class Trainer:
 
     def _log(self, report: bool = False) -> None:
         """Logs the metrics since the last call (of every rank); agent reports when due (or `report`)."""
+        batch = self.learner.last_batch
+        report = self.phase.training and batch is not None and (self.clocks["report"](self.step) or report)
         ranks = distributed.gather((self.pending.take(), self.replay.stats(), self.driver.stats()))
-        if ranks is None:  # the lead logs
+        if ranks is None:  # the lead logs (and reports: the clocks stay alike on every rank)
             self.logged_step = self.step
             return
         for scalars, _, _ in ranks:
             self.pending.extend(scalars)
         metrics: dict[str, Any] = self.pending.means()
-        batch = self.learner.last_batch
-        if self.phase.training and batch is not None and (self.clocks["report"](self.step) or report):
+        if report:
             metrics.update({f"report/{k}": v for k, v in self.agent.report(batch).items()})
             if self.eval_replay is not None and self.eval_replay.episodes:
                 eval_batch = self.eval_replay.sample(self.settings.batch_size)
