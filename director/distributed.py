@@ -139,9 +139,13 @@ def start(where: World, device: torch.device, choice: str = "auto", timeout: flo
     if "nccl" in name:
         os.environ.setdefault("TORCH_NCCL_BLOCKING_WAIT", "1")
         torch.cuda.set_device(device)
-    with _collective(f"joining the {where.size} processes of the run", timeout):
-        dist.init_process_group(name, timeout=datetime.timedelta(seconds=timeout), rank=where.rank,
-                                world_size=where.size)
+    try:
+        with _collective(f"joining the {where.size} processes of the run", timeout):
+            dist.init_process_group(name, timeout=datetime.timedelta(seconds=timeout), rank=where.rank,
+                                    world_size=where.size)
+    except ValueError as error:  # the rendezvous's variables are missing or wrong
+        raise ConfigError(f"cannot join the {where.size} processes of the run: {error}; start it with torchrun, "
+                          f"or set MASTER_ADDR and MASTER_PORT for every process") from None
     _world = dataclasses.replace(where, timeout=timeout)
     return _world
 

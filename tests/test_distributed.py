@@ -230,6 +230,10 @@ def test_the_launchers_variables_describe_the_world(monkeypatch):
     monkeypatch.setenv("LOCAL_RANK", "1")
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
     assert distributed.launched() == distributed.World(3, 4, 1, 2)
+    monkeypatch.delenv("MASTER_ADDR", raising=False)
+    with pytest.raises(cfg.ConfigError, match="cannot join the 4 processes of the run.*MASTER_ADDR"):
+        distributed.start(distributed.launched(), torch.device("cpu"))
+    assert not distributed.active()
     monkeypatch.setenv("RANK", "4")
     with pytest.raises(cfg.ConfigError, match="do not fit WORLD_SIZE 4"):
         distributed.launched()
