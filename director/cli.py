@@ -85,6 +85,8 @@ def cmd_train(argv: list[str]) -> int:
     if "-h" in argv or "--help" in argv:
         print(train_help())
         return 0
+    from director.distributed import quiet_unless_lead
+    quiet_unless_lead()  # under torchrun, rank 0 alone prints its progress
     config, logdir = resolve_run(argv)
     from director.run.build import resolve_device, train
     resolve_device(config.device)  # before any work

@@ -42,6 +42,9 @@ sections:  # each key is listed in the first section whose regex matches it
   logger:
     about: 'Where metrics go.'
     keys: 'logger\..*'
+  distributed:
+    about: 'Runs on several processes, GPUs or machines started by torchrun (docs/distributed.md).'
+    keys: 'dist\..*'
   world model:
     about: 'The world model: RSSM, encoder, decoder, heads, loss scales and optimiser (docs/algorithm.md §1).'
     keys: '(rssm|encoder|decoder|reward_head|cont_head|loss_scales|model_opt|wmkl)(\..*)?|wmkl_balance|transform_rewards'
@@ -62,7 +65,11 @@ keys:
   precision: 'auto (bf16 autocast where the device computes it natively, else float32), 32 or bf16; distribution outputs and critics stay float32'
   threads: 'torch threads; 0: one when env workers run in processes, else torch''s default'
   compile: 'torch.compile the RSSM steps and every network: faster steps after a slow first one'
-  batch_size: 'sequences per training batch (B)'
+  batch_size: 'sequences per training batch (B); under torchrun each process samples its own'
+
+  # --- distributed
+  dist.backend: 'auto, gloo or nccl: auto sends GPU tensors through NCCL when each rank has a GPU of its own, else everything through gloo'
+  dist.timeout: 'seconds a rank waits for the others in a collective before the run stops with an error'
 
   # --- env
   env.amount: 'number of envs stepped together'
@@ -84,13 +91,13 @@ keys:
   env.weaker: 'LocoNav: scale of the actions (below 1: a weaker walker)'
 
   # --- replay
-  replay.size: 'capacity in env steps; the oldest episodes leave memory first (their files stay on disk)'
+  replay.size: 'capacity in env steps (per process under torchrun); the oldest episodes leave memory first (their files stay on disk)'
   replay.chunk: 'length T of the sampled sequences; episodes shorter than a chunk are not kept'
   replay.prio_starts: 'extra start indices before an episode''s start, as a fraction of the chunk (clipped to its first chunk)'
   replay.prio_ends: 'extra start indices after the last full chunk, as a fraction of the chunk (clipped to its last chunk: favours episode ends)'
 
   # --- train
-  train.steps: 'budget in env steps, summed over the envs; training stops with a checkpoint there'
+  train.steps: 'budget in env steps, summed over the envs (of every process under torchrun); training stops with a checkpoint there'
   train.train_every: 'env steps (summed over envs) between updates; the replay ratio is batch_size x chunk / train_every'
   train.train_steps: 'updates each time one is due'
   train.train_fill: 'env steps of random actions in the replay before training begins'

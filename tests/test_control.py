@@ -51,6 +51,29 @@ def test_a_stop_request_saves_only_once_training_began(capsys):
     assert "[train] stopped by SIGTERM" in capsys.readouterr().out
 
 
+def test_on_several_ranks_the_agreed_signal_decides_not_the_own_one():
+    stop = StopSignals()
+    stop.signal = signal.SIGTERM  # arrived after the ranks agreed on no signal: waits for the next agreement
+    stop.raise_if_asked(5, save=None, agreed=0)
+    stop.signal = None
+    with pytest.raises(Interrupted, match=r"stopped by SIGINT \(sent to another rank\) at step 9; saved ckpt"):
+        stop.raise_if_asked(9, save=lambda: "ckpt", agreed=signal.SIGINT)
+    stop.signal = signal.SIGINT
+    with pytest.raises(Interrupted, match="stopped by SIGINT at step 9"):
+        stop.raise_if_asked(9, save=lambda: "ckpt", agreed=signal.SIGINT)
+
+
+def test_a_repeated_signal_interrupts_at_once_unless_a_launcher_forwards_signals():
+    with StopSignals() as stop:
+        signal.raise_signal(signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    with StopSignals(repeated=False) as stop:  # torchrun: Ctrl-C arrives twice, the step still ends whole
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)
+        assert stop.signal == signal.SIGINT
+
+
 def test_signals_are_caught_inside_the_block_and_restored_after():
     before = signal.getsignal(signal.SIGTERM)
     with StopSignals() as stop:

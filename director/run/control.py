@@ -114,13 +114,16 @@ class Interrupted(KeyboardInterrupt):
 class StopSignals:
     """Within `with`, the first SIGINT/SIGTERM only sets `signal`; the loop stops at the next whole step.
 
-    A second SIGINT interrupts at once. Handlers are installed only in the main thread.
+    A second signal interrupts at once, unless `repeated` is False: under torchrun, which passes the
+    signals it receives on to its ranks (so Ctrl-C reaches each rank twice) and kills them itself when
+    they take too long. Handlers are installed only in the main thread.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self):
+    def __init__(self, repeated: bool = True):
         self.signal: int | None = None
+        self.repeated = repeated
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopSignals:
@@ -137,20 +140,30 @@ class StopSignals:
     def name(self) -> str:
         return signal.Signals(self.signal).name if self.signal is not None else ""
 
-    def raise_if_asked(self, step: int, save: Callable[[], pathlib.Path] | None) -> None:
-        """After a signal: saves (with `save`, once training began), says what happened, raises Interrupted."""
-        if self.signal is None:
+    def raise_if_asked(self, step: int, save: Callable[[], pathlib.Path] | None, agreed: int | None = None) -> None:
+        """After a signal: saves (with `save`, once training began), says what happened, raises Interrupted.
+
+        `agreed` is the signal that the ranks of a distributed run agreed on (0: none; docs/distributed.md),
+        which then decides instead of this process's own: a signal that arrives after the ranks agreed
+        waits for the next agreement.
+        """
+        number = self.signal if agreed is None else agreed or None
+        if number is None:
             return
+        name = signal.Signals(number).name + ("" if number == self.signal else " (sent to another rank)")
         if save is not None:
-            message = f"stopped by {self.name} at step {step:,}; saved {save()}; the same command continues"
+            message = f"stopped by {name} at step {step:,}; saved {save()}; the same command continues"
         else:  # a checkpoint now would make the resumed run skip the rest of the prefill
-            message = (f"stopped by {self.name} at step {step:,} while prefilling, before the first "
+            message = (f"stopped by {name} at step {step:,} while prefilling, before the first "
                        f"checkpoint; the same command starts again")
         say(f"[train] {message}")  # also when stdout is a closed pipe: the checkpoint is saved
         raise Interrupted(message)
 
     def _handle(self, number: int, frame) -> None:
         if self.signal is not None:
-            raise KeyboardInterrupt
+            if self.repeated:
+                raise KeyboardInterrupt
+            return
         self.signal = number
-        say(f"\n[train] {signal.Signals(number).name}: stopping after this step (Ctrl-C again: at once)")
+        hint = " (Ctrl-C again: at once)" if self.repeated else ""
+        say(f"\n[train] {signal.Signals(number).name}: stopping after this step{hint}")
