@@ -99,18 +99,17 @@ class Optimizer:
     exceeds `clip` (no clipping when `clip` is 0), and — only when the loss and the norm are finite —
     applies `p ← p·(1 − wd·lr)` to kernels (parameters with ndim ≥ 2: weight matrices, conv kernels; never
     biases, norm parameters or 1-D vectors), then the Adam step. A non-finite loss or gradient skips the
-    whole update. `scaler` is an optional `torch.amp.GradScaler` for CUDA float16.
+    whole update.
 
     On several ranks (director/distributed.py) the gradients and the loss are first averaged over the
     ranks, so the norm, the clipping, the skip decision and the step are the same on all of them.
     """
 
     def __init__(self, name: str, params_or_modules: nn.Module | Iterable, lr: float, eps: float = 1e-6,
-                 clip: float = 100.0, wd: float = 0.0, wd_pattern: str = "kernel",
-                 scaler: torch.amp.GradScaler | None = None):
+                 clip: float = 100.0, wd: float = 0.0, wd_pattern: str = "kernel"):
         if wd_pattern not in WD_PATTERNS:
             raise ValueError(f"unknown wd_pattern '{wd_pattern}'; known: {', '.join(WD_PATTERNS)}")
-        self.name, self.clip, self.wd, self.scaler = name, clip, wd, scaler
+        self.name, self.clip, self.wd = name, clip, wd
         self.params = _collect_params(params_or_modules)
         if not self.params:
             raise ValueError(f"optimizer '{name}' got no trainable parameters")
@@ -122,20 +121,17 @@ class Optimizer:
     def lr(self) -> float:
         return self.opt.param_groups[0]["lr"]
 
-    def step(self, loss: torch.Tensor, retain_graph: bool = False) -> dict[str, torch.Tensor]:
+    def step(self, loss: torch.Tensor) -> dict[str, torch.Tensor]:
         """One update from `loss` (float32 scalar); returns detached metric tensors."""
         if loss.ndim != 0 or loss.dtype != torch.float32:
             raise ValueError(f"optimizer '{self.name}' needs a float32 scalar loss, "
                              f"got {loss.dtype} of shape {list(loss.shape)}")
         params = [p for p in self.params if p.requires_grad]
         self.opt.zero_grad(set_to_none=True)
-        scaled = self.scaler.scale(loss) if self.scaler is not None else loss
-        grads = torch.autograd.grad(scaled, params, retain_graph=retain_graph, allow_unused=True)
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
         for param, grad in zip(params, grads):
             # autograd may hand back a broadcast view (e.g. of a sum); the in-place clip needs real memory
             param.grad = grad.contiguous() if grad is not None and 0 in grad.stride() else grad
-        if self.scaler is not None:
-            self.scaler.unscale_(self.opt)
         with torch.no_grad():
             checked = loss.detach()
             if distributed.active():  # every rank continues with the same mean gradients and loss
@@ -150,28 +146,20 @@ class Optimizer:
                 kernels = [p for p in updated if p.ndim >= 2]
                 if self.wd and kernels:
                     torch._foreach_mul_(kernels, 1.0 - self.wd * self.lr)  # decoupled weight decay
-                if self.scaler is not None:
-                    self.scaler.step(self.opt)
-                else:
-                    self.opt.step()
+                self.opt.step()
                 self.steps += 1
                 self.skipped = 0
             else:
                 self.skipped += 1
-        metrics = {
+        return {
             f"{self.name}_loss": loss.detach(),
             f"{self.name}_grad_norm": norm,
             f"{self.name}_grad_overflow": (~finite).float(),
             f"{self.name}_grad_steps": torch.full((), float(self.steps), device=loss.device),
         }
-        if self.scaler is not None:
-            self.scaler.update()
-            metrics[f"{self.name}_grad_scale"] = torch.full((), self.scaler.get_scale(), device=loss.device)
-        return metrics
 
     def state_dict(self) -> dict:
-        return {"adam": self.opt.state_dict(), "steps": self.steps, "skipped": self.skipped,
-                "scaler": self.scaler.state_dict() if self.scaler is not None else None}
+        return {"adam": self.opt.state_dict(), "steps": self.steps, "skipped": self.skipped}
 
     def load_state_dict(self, state: dict) -> None:
         """Loads `state_dict()`'s output; a checkpoint of `torch.optim.Adam` loads too (same moments)."""
@@ -182,8 +170,6 @@ class Optimizer:
         except (KeyError, ValueError) as error:
             raise ValueError(f"optimizer '{self.name}': {error}") from None
         self.steps, self.skipped = int(state["steps"]), int(state["skipped"])
-        if self.scaler is not None and state.get("scaler"):
-            self.scaler.load_state_dict(state["scaler"])
 
 
 def _global_norm(grads: list[torch.Tensor], device: torch.device) -> torch.Tensor:

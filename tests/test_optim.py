@@ -150,26 +150,6 @@ def test_nonfinite_loss_or_gradient_skips_the_update_and_counts():
     assert (opt.skipped, opt.steps) == (0, 1)
 
 
-def test_grad_scaler_unscales_and_halves_on_overflow():
-    torch.manual_seed(4)
-    model = Toy()
-    reference = copy.deepcopy(model)
-    scaler = torch.amp.GradScaler("cpu", init_scale=2.0**10)
-    opt = Optimizer("model", model, lr=1e-2, wd=1e-2, scaler=scaler)
-    ref_opt = Optimizer("model", reference, lr=1e-2, wd=1e-2)
-    x = torch.randn(8, 4)
-    for _ in range(2):
-        metrics = opt.step(_loss(model, x))
-        ref_metrics = ref_opt.step(_loss(reference, x))
-        torch.testing.assert_close(metrics["model_grad_norm"], ref_metrics["model_grad_norm"])
-    for a, b in zip(model.parameters(), reference.parameters()):
-        torch.testing.assert_close(a, b)
-    assert metrics["model_grad_scale"].item() == 2.0**10
-    metrics = opt.step(_loss(model, x) * float("inf"))
-    assert metrics["model_grad_overflow"].item() == 1.0 and opt.skipped == 1
-    assert scaler.get_scale() == 2.0**9 and opt.state_dict()["scaler"]["scale"] == 2.0**9
-
-
 def test_gradients_reach_only_the_optimizers_parameters():
     actor, world = nn.Linear(3, 2), nn.Linear(3, 3)
     opt = Optimizer("actor", actor, lr=1e-3)
