@@ -10,8 +10,9 @@ import pytest
 from director import cli
 from director import config as cfg
 from director.aggregate import binned_iqm_ci, iqm, iqm_interval
+from director.goal_strips import episode_goal_strip, goal_strip
 from director.logger import write_mp4
-from director.viz import Run, goal_strip, group_labels, group_runs
+from director.viz import Run, group_labels, group_runs
 
 
 def test_binned_iqm_and_bootstrap_interval_against_hand_computation():
@@ -135,7 +136,6 @@ def test_viz_names_the_metrics_a_run_has_when_the_metric_is_missing(tmp_path, ca
 
 
 def test_episode_goal_strip_takes_the_last_step_of_each_goal_period():
-    from director.viz import episode_goal_strip
     frames = np.zeros((30, 4, 8, 3), np.uint8)
     for t in range(30):
         frames[t] = t
