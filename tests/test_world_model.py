@@ -546,7 +546,7 @@ def test_bf16_losses_match_float32():
 
 
 def test_rssm_sampler_matches_the_categorical_and_passes_straight_through_gradients():
-    from director.world_model import RSSM
+    from director.rssm import RSSM
     rssm = RSSM(8, 4, 5, 8, 2, 8, unimix=0.1)
     torch.manual_seed(0)
     logit = torch.randn(1, 4, 5).expand(100000, 4, 5).clone().requires_grad_()
