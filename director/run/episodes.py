@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import re
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
 
+from director.agent import Agent
 from director.config import ConfigError
 
 
@@ -103,6 +104,19 @@ class VideoRecorder:
         beside Director's goals start with the episode, not at the agent's first step within it)."""
         if self.frames is not None:
             self.frames, self.wanted = None, True
+
+    def policy(self, agent: Agent, write: Callable[[str, np.ndarray], None]) -> Callable:
+        """`agent`'s train policy as the driver calls it, `(obs, state) -> (action, state)`, recording the
+        videos that are due and handing each finished one to `write(name, frames)`; a new agent (`new_agent`)."""
+        self.new_agent()
+
+        def act(obs: dict[str, np.ndarray], state: Any) -> tuple[np.ndarray, Any]:
+            outputs, state = agent.policy(obs, state, "train", video=self.recording(obs))
+            for name, frames in self.add(obs, outputs).items():
+                write(name, frames)
+            return outputs["action"], state
+
+        return act
 
     def recording(self, obs: dict[str, np.ndarray]) -> bool:
         if obs["is_first"][0]:

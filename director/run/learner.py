@@ -6,6 +6,8 @@ the module whose loss stayed non-finite for `max_nonfinite` updates in a row.
 
 from __future__ import annotations
 
+import pathlib
+from collections.abc import Callable
 from typing import Any
 
 from director.agent import Agent
@@ -47,6 +49,14 @@ class Learner:
     def diverged(self) -> str | None:
         """The module whose loss was non-finite `max_nonfinite` times in a row, if any."""
         return next((name for name, opt in self.optimizers.items() if opt.skipped >= self.max_nonfinite), None)
+
+    def stop_if_diverged(self, step: int, save: Callable[[], pathlib.Path]) -> None:
+        """After an update: TrainingDiverged, with a checkpoint written by `save`, when `diverged()`."""
+        name = self.diverged()
+        if name:
+            path = save()
+            raise TrainingDiverged(f"the {name} loss was non-finite for {self.max_nonfinite} consecutive "
+                                   f"updates; stopped at step {step:,} with a checkpoint in {path}")
 
     def _counters(self) -> dict[str, tuple[int, int]]:
         return {name: (opt.steps, opt.skipped) for name, opt in self.optimizers.items()}

@@ -3,7 +3,8 @@ and resuming a run from its newest checkpoint.
 
 Each part has `state_dict()` and `load_state_dict(state)`: the agents, replays, driver and episode
 statistics are parts themselves; the small adapters below make parts of the loop's counters,
-torch's random generators, the metrics gathered since the last log line and the config.
+torch's random generators, the metrics gathered since the last log line and the config. Which
+parts a training run registers, and in which order: director/run/checkpointing.py.
 
 A run on several ranks (docs/distributed.md) has parts that every rank holds alike (the agent, the
 counters) and parts of each rank's own (`local`: its envs, replay shard, random streams, pending
@@ -23,7 +24,7 @@ import torch
 
 from director import distributed
 from director.checkpoint import CheckpointDir, CheckpointError, CheckpointMismatch, check_usable, load, load_into
-from director.logger import Logger, to_scalar
+from director.logger import to_scalar
 
 WORLD = "world"  # the checkpoint entry of a run on several ranks
 
@@ -122,20 +123,6 @@ def restore(state: RunState, checkpoints: CheckpointDir, device: str | torch.dev
             error = failed
     distributed.raise_if_any(error, f"the ranks cannot all continue from {path}")
     return path
-
-
-def resume_logs(logger: Logger, step: int, restored: pathlib.Path | None) -> None:
-    """Drops the metric records after the restored `step` and says so.
-
-    Without a checkpoint every record is dropped: they belong to a run that died before its first
-    checkpoint and whose steps are about to be taken again.
-    """
-    dropped = logger.resume(step)
-    if restored is not None:
-        print(f"[train] resumed from {restored.name} at step {step:,}"
-              + (f" ({dropped} metric records after it dropped)" if dropped else ""))
-    elif dropped:
-        print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
 
 
 def keep() -> None:
