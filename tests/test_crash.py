@@ -276,6 +276,8 @@ def test_checkpoint_restores_every_part_of_the_training_state(tmp_path):
     rng = torch.get_rng_state()
     state = first.state_dict()
     assert first.learner.updates > 1 and first.driver.state is not None
+    assert list(state) == ["step", "updates", "every", "agent", "random_agent", "replay", "torch_rng", "logged_step",
+                           "nonfinite_updates", "driver", "episodes", "pending", "cuda_rng", "config", "eval_replay"]
 
     second = build(config, logdir)
     assert second.restore()

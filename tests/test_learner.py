@@ -1,6 +1,8 @@
 """Agent updates on replay batches (director/run/learner.py): counting, skipped steps, divergence."""
 
-from director.run.learner import Learner
+import pytest
+
+from director.run.learner import Learner, TrainingDiverged
 
 
 class Opt:
@@ -70,3 +72,18 @@ def test_an_agent_without_optimisers_samples_nothing():
     replay = FakeReplay()
     learner = Learner(Random(), replay, batch_size=2, max_nonfinite=3)
     assert learner.update() == {} and learner.updates == 0 and replay.sampled == []
+
+
+def test_divergence_stops_with_a_checkpoint_only_once_a_module_diverged():
+    agent = FakeAgent()
+    learner = Learner(agent, FakeReplay(), batch_size=2, max_nonfinite=2)
+    saved = []
+    agent.finite["wm"] = False
+    learner.update()
+    learner.stop_if_diverged(1234, lambda: saved.append(1) or "ckpt")  # one skip of two: goes on
+    assert saved == []
+    learner.update()
+    with pytest.raises(TrainingDiverged, match="the wm loss was non-finite for 2 consecutive updates; "
+                                               "stopped at step 1,234 with a checkpoint in ckpt"):
+        learner.stop_if_diverged(1234, lambda: saved.append(1) or "ckpt")
+    assert saved == [1]

@@ -49,21 +49,21 @@ class Lockstep:
         self.together, self.save = together and distributed.active(), save
         self._agreed = None
 
-    def collect(self, step: int, collect: Callable[[], T]) -> T:
-        """The envs' step `collect()` with the decisions around it: before it, alone, a stop on a signal
-        (Interrupted); after it, a stop on an env that failed for good (EnvFailed) and, in step with other
-        ranks, the agreement (`agree`)."""
+    def collect(self, step: int, envs_step: Callable[[], T]) -> T:
+        """`envs_step()` (the envs' step at env step `step`) with the decisions around it: before it, alone, a
+        stop on a signal (Interrupted); after it, a stop on an env that failed for good (EnvFailed) and, in step
+        with other ranks, their agreement."""
         if not self.together:
             self.signals.raise_if_asked(step, self.save)
         failure = None
         try:
-            transitions = collect()
+            transitions = envs_step()
         except EnvFailed as error:
             failure = error
-        self.agree(step, failure)
+        self._agree(step, failure)  # raises when `failure` is set
         return transitions
 
-    def agree(self, step: int, failure: EnvFailed | None) -> None:
+    def _agree(self, step: int, failure: EnvFailed | None) -> None:
         """After the envs' step (`failure`: the env error it raised, if any): stops (EnvFailed) when an env failed
         for good; in step with other ranks, also when any rank failed or was sent a signal, and agrees on the
         lead's timers."""

@@ -8,8 +8,9 @@ The `Trainer` receives built objects (director/run/build.py makes them from a co
 
 each a driver loop with its own callbacks per env transition (count, replay, episode statistics,
 "update if due") and per vector step (video, log line, checkpoint when due). Elsewhere: what the
-checkpoint holds (run/checkpointing.py; the replays reload their episodes from disk), a log line's
-metrics (run/metrics.py), the decisions to stop or to log or save on a wall-clock timer (run/lockstep.py).
+checkpoint holds (director/run/checkpointing.py; the replays reload their episodes from disk), a log
+line's metrics (director/run/metrics.py), the decisions to stop, and to log or save on a wall-clock
+timer (director/run/lockstep.py).
 
 On several ranks (docs/distributed.md) every rank runs this loop on its own envs and replay shard, in
 step: `step` counts the env steps of all ranks, so the clocks fire at the same steps everywhere, and the
