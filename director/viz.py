@@ -357,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     except NormalizeError as error:  # before any file is written
         print(f"error: {error}", file=sys.stderr)
         return 2
-    except ckpt.StorageError as error:
+    except ckpt.StorageError as error:  # a full disk or an unwritable folder: one line, as every command
         print(f"error: {error}", file=sys.stderr)
-        return 1
+        return 2
     return 0 if with_metric else 2

@@ -82,3 +82,25 @@ def test_an_output_that_never_wrote_leaves_no_event_file(tmp_path):
     logger.flush()
     logger.close()
     assert list(tmp_path.iterdir()) == []
+
+
+VIZ_ONTO_A_FULL_DISK = """
+import json, pathlib, sys
+from director.viz import main
+run = pathlib.Path(sys.argv[1]).parent / "run"
+run.mkdir(exist_ok=True)
+with open(run / "metrics.jsonl", "w") as f:
+    for step in range(0, 10000, 1000):
+        f.write(json.dumps({"step": step, "episode/score": float(step)}) + "\\n")
+sys.exit(main(["--logdir", str(run), "--out", str(pathlib.Path(sys.argv[1]) / "curve.png")]))
+"""
+
+
+def test_viz_onto_a_full_disk_ends_with_one_line_and_status_2(tmp_path):
+    if not can_mount_tmpfs():
+        pytest.skip("this machine does not allow mounting a tmpfs in a user namespace")
+    result = run_on_tmpfs(tmp_path / "mnt", VIZ_ONTO_A_FULL_DISK, size="4k")
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1].startswith(f"error: cannot write {tmp_path / 'mnt' / 'curve'}") and "disk is full" in lines[-1]
+    assert "Traceback" not in result.stderr
