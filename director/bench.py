@@ -13,7 +13,8 @@ Presets and `--key value` overrides are config values as for `director train`
     --seconds S        time budget of the timed train steps (default 60) and of the policy calls
     --warmup W         untimed train steps first (default 2); the first one also counts the FLOPs
     --policy-steps P   timed policy calls at batch 4 (default 200)
-    --peak-seconds X   how long to time the reference matmul (default 1)
+    --peak-seconds X   how long to time the reference matmul at the end (default 1); a quarter of
+                       it is also sampled after every timed train step (see "matmul peak" below)
     --peak-size M      its size M x M (default 1024)
     --json FILE        also write the figures as JSON
 
@@ -25,6 +26,11 @@ Only the agent's interface is used: `update(batch)`, `policy(obs, state)`,
 and convolutions, forward and backward, 2 FLOPs per multiply-add; elementwise
 ops are not counted), per phase (the FLOPs since the previous optimiser step,
 named by the optimiser that closes the phase) and per network.
+
+The matmul peak that the achieved rate is compared with is the median of samples taken
+between the timed train steps and once after them, in the precision of the train step: on
+a shared or virtual machine the peak itself drifts during a run, and a single sample after
+the steps can be off by half.
 """
 
 from __future__ import annotations
@@ -183,23 +189,27 @@ def _synchronizer(device: torch.device) -> Callable[[], None]:
     return lambda: None
 
 
-def time_calls(fn: Callable[[], Any], steps: int, seconds: float, sync: Callable[[], None]
-               ) -> tuple[list[float], float]:
-    """Runs `fn` `steps` times or until `seconds` have passed (at least once).
+def time_calls(fn: Callable[[], Any], steps: int, seconds: float, sync: Callable[[], None],
+               between: Callable[[], Any] | None = None) -> tuple[list[float], float]:
+    """Runs `fn` `steps` times or until its calls have taken `seconds` (at least once); `between`,
+    if given, between two calls, outside the timing.
 
     Returns the wall seconds of each call and the CPU seconds this process used
-    meanwhile (all its threads), which shows how much of the cores it got.
+    during the calls (all its threads), which shows how much of the cores it got.
     """
     durations: list[float] = []
-    cpu, begin = time.process_time(), time.perf_counter()
-    while len(durations) < max(steps, 1):
-        start = time.perf_counter()
+    cpu, timed = 0.0, 0.0
+    while True:
+        start, cpu_start = time.perf_counter(), time.process_time()
         fn()
         sync()
         durations.append(time.perf_counter() - start)
-        if time.perf_counter() - begin >= seconds:
-            break
-    return durations, time.process_time() - cpu
+        cpu += time.process_time() - cpu_start
+        timed += durations[-1]
+        if len(durations) >= max(steps, 1) or timed >= seconds:
+            return durations, cpu
+        if between is not None:
+            between()
 
 
 def matmul_peak(device: torch.device, dtype: torch.dtype, size: int, seconds: float) -> float:
@@ -302,7 +312,15 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     for _ in range(options["warmup"] - 1):
         agent.update(batch)
     sync()
-    train = _summary(time_calls(lambda: agent.update(batch), options["steps"], options["seconds"], sync))
+    size, seconds = options["peak-size"], options["peak-seconds"]
+    step_dtype = torch.bfloat16 if agent.precision == "bf16" else torch.float32
+    step_peaks: list[float] = []  # the peak in the train step's precision, sampled beside the steps
+
+    def sample_peak():
+        step_peaks.append(matmul_peak(device, step_dtype, size, seconds / 4))
+
+    train = _summary(time_calls(lambda: agent.update(batch), options["steps"], options["seconds"], sync,
+                                between=sample_peak))
 
     obs = policy_observations(synthetic_batch(obs_space, act_space, POLICY_BATCH, 1, rng), POLICY_BATCH)
     carry = {"state": None}
@@ -318,10 +336,13 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     policy["batch"] = POLICY_BATCH
     policy["env_steps_per_s"] = POLICY_BATCH * policy["calls_per_s"]
 
-    size, seconds = options["peak-size"], options["peak-seconds"]
     peak = {"size": size, "float32_gflops": matmul_peak(device, torch.float32, size, seconds)}
     if agent.precision == "bf16" or native_bf16(device)[0]:
         peak["bf16_gflops"] = matmul_peak(device, torch.bfloat16, size, seconds)
+    key = _peak_key(agent.precision)
+    step_peaks.append(peak[key])
+    peak["step_samples"] = step_peaks
+    peak["step_median"] = float(np.median(step_peaks))
     load_after = os.getloadavg()
     achieved = flops["total"] / train["s_per_call"] / 1e9
 
@@ -352,7 +373,7 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
         "flops": {"train_step": flops["total"], "phases": flops["phases"], "forward": flops["forward"],
                   "backward_and_outside": flops["backward_and_outside"],
                   "achieved_gflops": achieved,
-                  "fraction_of_peak": achieved / peak[_peak_key(agent.precision)]},
+                  "fraction_of_peak": achieved / peak["step_median"]},
         "matmul_peak": peak,
         "env_steps_per_s_learner_bound": learner_bound,
     }
@@ -377,6 +398,9 @@ def format_table(r: dict[str, Any]) -> str:
     peak_text = f"float32 {peak['float32_gflops']:.1f} GFLOP/s"
     if "bf16_gflops" in peak:
         peak_text += f", bf16 {peak['bf16_gflops']:.1f} GFLOP/s"
+    samples = peak["step_samples"]
+    peak_text += (f"; {_peak_key(m['precision']).split('_')[0]} beside the train steps: median "
+                  f"{peak['step_median']:.1f} of {len(samples)} samples ({min(samples):.1f}-{max(samples):.1f})")
     rows = [
         ("agent", f"{r['agent']} on {r['task']} (presets {' '.join(r['presets'])}{overrides})"),
         ("sizes", f"batch {s['batch_size']} x chunk {s['chunk']}, horizon {s['imag_horizon']}, "
@@ -400,7 +424,7 @@ def format_table(r: dict[str, Any]) -> str:
                    f"CPU share {p['cpu_share']:.0%})"),
         ("FLOPs/step", f"{_gflop(f['train_step'])}, achieved {f['achieved_gflops']:.1f} GFLOP/s "
                        f"({f['fraction_of_peak']:.0%} of the "
-                       f"{_peak_key(m['precision']).split('_')[0]} matmul peak)"),
+                       f"{_peak_key(m['precision']).split('_')[0]} matmul peak beside the steps)"),
         ("  by phase", "FLOPs since the previous optimiser step, named by that optimiser"),
         *[(f"    {name}", _gflop(v)) for name, v in f["phases"].items()],
         ("  by network", "forward FLOPs"),

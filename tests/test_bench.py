@@ -2,6 +2,7 @@
 
 import functools
 import json
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -141,8 +142,12 @@ def test_main_writes_the_figures_as_json(tmp_path, capsys, keep_threads):
     assert policy["env_steps_per_s"] == pytest.approx(4 * policy["calls_per_s"])
     assert flops["train_step"] > 0
     assert flops["achieved_gflops"] == pytest.approx(flops["train_step"] / train["s_per_step"] / 1e9)
-    peak = result["matmul_peak"]["bf16_gflops" if chosen == "bf16" else "float32_gflops"]
-    assert flops["fraction_of_peak"] == pytest.approx(flops["achieved_gflops"] / peak)
+    peak = result["matmul_peak"]
+    # one peak sample after each timed step but the last, then the end's measurement, in the step's precision
+    assert len(peak["step_samples"]) == train["count"]
+    assert peak["step_samples"][-1] == peak["bf16_gflops" if chosen == "bf16" else "float32_gflops"]
+    assert peak["step_median"] == pytest.approx(float(np.median(peak["step_samples"])))
+    assert flops["fraction_of_peak"] == pytest.approx(flops["achieved_gflops"] / peak["step_median"])
     assert sum(flops["phases"].values()) == flops["train_step"]
     assert sum(flops["forward"].values()) + flops["backward_and_outside"] == flops["train_step"]
     native = hardware.native_bf16(torch.device("cpu"))[0]
@@ -169,3 +174,16 @@ def test_options_are_split_from_config_overrides():
     assert bench.parse_args(["--precision", "bf16"])[:2] == (["pinpad", "small"], {"precision": "bf16"})
     with pytest.raises(cfg.ConfigError, match="--steps"):
         bench.parse_args(["--steps", "0"])
+
+
+def test_time_calls_runs_between_outside_the_timing():
+    calls, between = [], []
+    durations, cpu = bench.time_calls(lambda: calls.append(1), steps=3, seconds=60.0, sync=lambda: None,
+                                      between=lambda: (between.append(1), time.sleep(0.05)))
+    assert len(calls) == 3 and len(durations) == 3
+    assert len(between) == 2  # between two calls, not after the last
+    assert sum(durations) < 0.05 and cpu < 0.05  # the sleeps are not timed
+    # the budget counts the calls only: a between that takes longer than it does not stop the timing
+    durations, _ = bench.time_calls(lambda: None, steps=4, seconds=0.01, sync=lambda: None,
+                                    between=lambda: time.sleep(0.02))
+    assert len(durations) == 4
