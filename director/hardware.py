@@ -2,7 +2,8 @@
 
 `precision: auto` trains in bfloat16 autocast only where the device computes bfloat16 natively (a CPU
 with AMX-BF16 or AVX512-BF16, a CUDA device with bf16 support) and in float32 elsewhere: a CPU without
-native bf16 emulates it, and a train step becomes 2-3x slower than in float32 (docs/benchmarks.md).
+native bf16 emulates it, and a train step becomes slower than in float32: 2.6x on a CPU with AVX-512,
+8x on one with AVX2 only (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -46,10 +47,16 @@ def resolve_precision(name: str, device: torch.device) -> tuple[str, str]:
     return name, "set in the config"
 
 
+def emulated_bf16_slowdown() -> str:
+    """How much slower a train step ran in emulated bf16 than in float32 on CPUs of this vector width
+    (measured, docs/benchmarks.md)."""
+    return "2-3x" if torch.cpu.get_capabilities().get("avx512_f") else "about 8x"
+
+
 @functools.cache
 def _warn_emulated(reason: str) -> None:
-    warnings.warn(f"precision bf16: {reason}; expect a train step 2-3x slower than with precision 32 "
-                  "(precision auto picks the faster one)", RuntimeWarning, stacklevel=3)
+    warnings.warn(f"precision bf16: {reason}; expect a train step {emulated_bf16_slowdown()} slower than "
+                  "with precision 32 (precision auto picks the faster one)", RuntimeWarning, stacklevel=3)
 
 
 # glibc mallopt parameters (malloc.h).

@@ -21,9 +21,10 @@ def test_auto_picks_bf16_only_where_the_cpu_computes_it(monkeypatch, flags, nati
     assert ("emulated" in reason) != native
 
 
-def test_explicit_bf16_without_native_support_runs_and_warns_once(monkeypatch):
-    _capabilities(monkeypatch)
-    with pytest.warns(RuntimeWarning, match="2-3x slower"):
+@pytest.mark.parametrize("avx512, slowdown", [(True, "2-3x slower"), (False, "about 8x slower")])
+def test_explicit_bf16_without_native_support_runs_and_warns_once(monkeypatch, avx512, slowdown):
+    _capabilities(monkeypatch, avx512_f=avx512)
+    with pytest.warns(RuntimeWarning, match=slowdown):
         assert hardware.resolve_precision("bf16", torch.device("cpu")) == ("bf16", "set in the config")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
