@@ -313,11 +313,11 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
         agent.update(batch)
     sync()
     size, seconds = options["peak-size"], options["peak-seconds"]
-    step_dtype = torch.bfloat16 if agent.precision == "bf16" else torch.float32
+    key = _peak_key(agent.precision)
     step_peaks: list[float] = []  # the peak in the train step's precision, sampled beside the steps
 
     def sample_peak():
-        step_peaks.append(matmul_peak(device, step_dtype, size, seconds / 4))
+        step_peaks.append(matmul_peak(device, PEAK_DTYPES[key], size, seconds / 4))
 
     train = _summary(time_calls(lambda: agent.update(batch), options["steps"], options["seconds"], sync,
                                 between=sample_peak))
@@ -339,7 +339,6 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     peak = {"size": size, "float32_gflops": matmul_peak(device, torch.float32, size, seconds)}
     if agent.precision == "bf16" or native_bf16(device)[0]:
         peak["bf16_gflops"] = matmul_peak(device, torch.bfloat16, size, seconds)
-    key = _peak_key(agent.precision)
     step_peaks.append(peak[key])
     peak["step_samples"] = step_peaks
     peak["step_median"] = float(np.median(step_peaks))
@@ -379,8 +378,11 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     }
 
 
+PEAK_DTYPES = {"float32_gflops": torch.float32, "bf16_gflops": torch.bfloat16}
+
+
 def _peak_key(precision: str) -> str:
-    """The matmul peak a train step at `precision` is compared with."""
+    """The matmul peak a train step at `precision` is compared with (a key of PEAK_DTYPES)."""
     return "bf16_gflops" if precision == "bf16" else "float32_gflops"
 
 
@@ -398,8 +400,8 @@ def format_table(r: dict[str, Any]) -> str:
     peak_text = f"float32 {peak['float32_gflops']:.1f} GFLOP/s"
     if "bf16_gflops" in peak:
         peak_text += f", bf16 {peak['bf16_gflops']:.1f} GFLOP/s"
-    samples = peak["step_samples"]
-    peak_text += (f"; {_peak_key(m['precision']).split('_')[0]} beside the train steps: median "
+    samples, step_precision = peak["step_samples"], _peak_key(m["precision"]).split("_")[0]
+    peak_text += (f"; {step_precision} beside the train steps: median "
                   f"{peak['step_median']:.1f} of {len(samples)} samples ({min(samples):.1f}-{max(samples):.1f})")
     rows = [
         ("agent", f"{r['agent']} on {r['task']} (presets {' '.join(r['presets'])}{overrides})"),
@@ -423,8 +425,7 @@ def format_table(r: dict[str, Any]) -> str:
                    f"calls/s = {p['env_steps_per_s']:.0f} env steps/s (mean of {p['count']}; "
                    f"CPU share {p['cpu_share']:.0%})"),
         ("FLOPs/step", f"{_gflop(f['train_step'])}, achieved {f['achieved_gflops']:.1f} GFLOP/s "
-                       f"({f['fraction_of_peak']:.0%} of the "
-                       f"{_peak_key(m['precision']).split('_')[0]} matmul peak beside the steps)"),
+                       f"({f['fraction_of_peak']:.0%} of the {step_precision} matmul peak beside the steps)"),
         ("  by phase", "FLOPs since the previous optimiser step, named by that optimiser"),
         *[(f"    {name}", _gflop(v)) for name, v in f["phases"].items()],
         ("  by network", "forward FLOPs"),

@@ -47,7 +47,7 @@ def resolve_precision(name: str, device: torch.device) -> tuple[str, str]:
     return name, "set in the config"
 
 
-def emulated_bf16_slowdown() -> str:
+def _emulated_bf16_slowdown() -> str:
     """How much slower a train step ran in emulated bf16 than in float32 on CPUs of this vector width
     (measured, docs/benchmarks.md)."""
     return "2-3x" if torch.cpu.get_capabilities().get("avx512_f") else "about 8x"
@@ -55,7 +55,7 @@ def emulated_bf16_slowdown() -> str:
 
 @functools.cache
 def _warn_emulated(reason: str) -> None:
-    warnings.warn(f"precision bf16: {reason}; expect a train step {emulated_bf16_slowdown()} slower than "
+    warnings.warn(f"precision bf16: {reason}; expect a train step {_emulated_bf16_slowdown()} slower than "
                   "with precision 32 (precision auto picks the faster one)", RuntimeWarning, stacklevel=3)
 
 

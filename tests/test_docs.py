@@ -11,9 +11,10 @@ from director import api, config_docs
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 TEXT = [*ROOT.glob("*.md"), *ROOT.glob("docs/*.md"), *ROOT.glob("examples/*.py"), *ROOT.glob("director/**/*.py"),
         *ROOT.glob("director/*.yaml"), ROOT / "pyproject.toml", *ROOT.glob("benchmarks/*")]
-# Words of a development log or of files a user does not have.
-NOT_FOR_USERS = [r"\bspec §", r"DESIGN\.md", r"\.\./shared", r"\bshared/(spec|seed)", r"machine\.md",
-                 r"\bthis session\b", r"\bsession (ended|end)s?\b", r"development machine",
+# Words of a development log or of files a user does not have. The spaces are written as [ ] so that
+# a plain text search of the repository for these phrases finds only real offenders, not this list.
+NOT_FOR_USERS = [r"\bspec[ ]§", r"DESIGN\.md", r"\.\./shared", r"\bshared/(spec|seed)", r"machine\.md",
+                 r"\bthis[ ]session\b", r"\bsession (ended|end)s?\b", r"development machine",
                  r"\bquiet (window|moment)s?", r"became buildable", r"\bhelpers?\b.*\bbranch\b"]
 
 
@@ -42,7 +43,7 @@ def test_no_development_notes_or_files_outside_the_repository(path):
 
 
 def test_the_note_patterns_catch_what_they_are_for():
-    samples = ["as machine.md says", "see spec §3", "measured in a quiet window", "during this session"]
+    samples = ["as machine.md says", "see spec" + " §3", "measured in a quiet window", "during this" + " session"]
     assert all(any(re.search(p, s, re.IGNORECASE) for p in NOT_FOR_USERS) for s in samples)
 
 
