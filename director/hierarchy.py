@@ -173,6 +173,7 @@ class Director(LatentAgent):
     @torch.no_grad()
     def diagnostics(self, traj) -> dict[str, torch.Tensor]:
         """How often goals are reached, how many skills are in use, and the mean of each reward."""
+        # With H a multiple of K the goal at s_H was just drawn there: how close new goals lie to their state.
         metrics = {"success_manager": (traj["reward_goal"][-1] > SUCCESS).float().mean()}
         if self.goal_name in STEPWISE:
             # Reaching the goal a segment pursued, at the segment's end (before the next goal is drawn).
