@@ -172,7 +172,7 @@ class Director(LatentAgent):
 
     @torch.no_grad()
     def diagnostics(self, traj) -> dict[str, torch.Tensor]:
-        """How often goals are reached, how many skills are in use, and the mean of each reward."""
+        """How near new goals lie to their state, how often pursued goals are reached, skills in use, reward means."""
         # With H a multiple of K the goal at s_H was just drawn there: how close new goals lie to their state.
         metrics = {"success_manager": (traj["reward_goal"][-1] > SUCCESS).float().mean()}
         if self.goal_name in STEPWISE:
