@@ -440,19 +440,27 @@ def test_the_prior_script_trains_on_all_but_the_held_out_episodes_and_logs_each_
     assert [row["update"] for row in rows] == [1, 2]
     assert all(row["wmkl_scale_mean"] == 0.5 for row in rows)  # --set reached the world model
     assert all(np.isfinite(row["KL(post||prior) at rewarded steps"]) for row in rows)
-    # --load continues from --save's weights; --updates 0 only evaluates; --strip draws the two events.
-    weights, strip = tmp_path / "wm.pt", tmp_path / "strip.png"
-    monkeypatch.setattr("sys.argv", sys.argv[:] + ["--updates", "1", "--save", str(weights)])
+    # --save keeps the weights, the optimiser and the update count; --load continues from them, counting on;
+    # --updates 0 only evaluates; --strip draws the two events.
+    import torch
+    weights, strip, more = tmp_path / "wm.pt", tmp_path / "strip.png", tmp_path / "more.pt"
+    argv = sys.argv[:]
+    monkeypatch.setattr("sys.argv", argv + ["--updates", "1", "--save", str(weights)])
     prior_script.main()
-    monkeypatch.setattr("sys.argv", sys.argv[:-4] + ["--updates", "0", "--load", str(weights), "--strip", str(strip)])
+    saved = torch.load(weights)
+    assert saved["updates"] == 1 and saved["optimizer"]["steps"] == 1
+    monkeypatch.setattr("sys.argv", argv + ["--updates", "2", "--load", str(weights), "--save", str(more)])
+    prior_script.main()
+    assert [json.loads(line)["update"] for line in out.read_text().splitlines()] == [2, 3]
+    assert torch.load(more)["updates"] == 3 and torch.load(more)["optimizer"]["steps"] == 3
+    monkeypatch.setattr("sys.argv", argv + ["--updates", "0", "--load", str(weights), "--strip", str(strip)])
     prior_script.main()
     [row] = [json.loads(line) for line in out.read_text().splitlines()]
-    assert row["update"] == 0 and "kl" not in row
-    import torch
+    assert row["update"] == 1 and "kl" not in row
     for load, same in ((True, True), (False, False)):  # the row is the loaded model's evaluation
         agent, _ = prior_script.world_model_agent(["pinpad", "debug"], {}, seed=0)
         if load:
-            agent.wm.load_state_dict(torch.load(weights))
+            agent.wm.load_state_dict(saved["world_model"])
         summary = prior_script.evaluate(agent, [_rewarded_episode()])
         assert (summary == {k: v for k, v in row.items() if k in summary}) == same
     import imageio.v3 as iio

@@ -17,9 +17,11 @@ updates it prints, and appends to `--out` as a JSON line:
   (`step_events`: the +10, a pad registered in the status bar, the history cleared, nothing of these).
 
 `--set key=value` changes the config (e.g. the KL scale) as `director train` would. `--save` writes the
-trained world model, `--load` starts from one (`--updates 0` only evaluates it), `--action-shift 1` gives the
-one-step prior of the KL figures the previous step's action instead of the one taken (for a random agent an
-unrelated action: the KL then shows how much the prior draws from the action), and `--strip` writes a PNG:
+trained world model with its optimiser state and update count; `--load` continues from such a file (its lines
+count on from the loaded updates, with batches drawn afresh) and `--updates 0` only evaluates it.
+`--action-shift 1` gives the one-step prior of the KL figures the previous step's action instead of the one
+taken (for a random agent an unrelated action: the KL then shows how much the prior draws from the action),
+and `--strip` writes a PNG:
 for the first rewarded steps and pad registrations of the held-out episodes, frames t-1 and t, the
 posterior at t and a sample of the one-step prior at t, decoded.
 """
@@ -148,19 +150,23 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--configs", nargs="+", default=["pinpad", "small"])
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--save", type=pathlib.Path, help="write the world model's weights here at the end")
-    parser.add_argument("--load", type=pathlib.Path, help="start from world-model weights written by --save")
+    parser.add_argument("--save", type=pathlib.Path, help="write the world model and its optimiser here at the end")
+    parser.add_argument("--load", type=pathlib.Path, help="continue from a file written by --save")
     parser.add_argument("--strip", type=pathlib.Path, help="write a PNG of prior and posterior at the end")
     parser.add_argument("--action-shift", type=int, default=0,
                         help="give the KL's one-step prior the action of this many steps earlier")
     args = parser.parse_args()
     agent, config = world_model_agent(args.configs, dict(item.split("=", 1) for item in args.set), args.seed)
+    done = 0  # updates behind the loaded model
     if args.load:
-        agent.wm.load_state_dict(torch.load(args.load))
+        saved = torch.load(args.load)
+        agent.wm.load_state_dict(saved["world_model"])
+        agent.wm.opt.load_state_dict(saved["optimizer"])
+        done = saved["updates"]
     files = sorted((args.logdir / "replay").glob("*.npz"))
     if len(files) <= args.held:
         raise SystemExit(f"{args.logdir} holds {len(files)} episodes; need more than --held {args.held}")
-    replay = Replay(None, 10**9, config.replay.chunk, seed=args.seed)
+    replay = Replay(None, 10**9, config.replay.chunk, seed=args.seed + done)  # a continued run: new batches
     for path in files[:-args.held]:
         replay.add_episode(dict(np.load(path)))
     held = [dict(np.load(path)) for path in files[-args.held:]]
@@ -176,7 +182,7 @@ def main() -> None:
                 window.append({k: float(metrics[k]) for k in TRAIN_METRICS})
                 if update % args.every and update != 1:
                     continue
-            row = {"update": update, "seconds": round(time.time() - start, 1)}
+            row = {"update": done + update, "seconds": round(time.time() - start, 1)}
             row.update({k: float(np.mean([w[k] for w in window])) for k in TRAIN_METRICS if window})
             row.update(evaluate(agent, held, shift=args.action_shift))
             window = []
@@ -184,7 +190,8 @@ def main() -> None:
             log.flush()
             print(json.dumps(row), flush=True)
     if args.save:
-        torch.save(agent.wm.state_dict(), args.save)
+        torch.save({"world_model": agent.wm.state_dict(), "optimizer": agent.wm.opt.state_dict(),
+                    "updates": done + args.updates}, args.save)
     if args.strip:
         import imageio.v3 as iio
         args.strip.parent.mkdir(parents=True, exist_ok=True)
