@@ -465,3 +465,34 @@ def test_the_prior_script_trains_on_all_but_the_held_out_episodes_and_logs_each_
         assert (summary == {k: v for k, v in row.items() if k in summary}) == same
     import imageio.v3 as iio
     assert iio.imread(strip).shape == (3 * 64, 4 * 64, 3)  # the rewarded step and the two registrations
+
+
+def test_the_prior_script_finds_the_player_in_env_frames_and_in_decoded_ones(monkeypatch):
+    # pinpad_prior.player_found decodes the posterior at t and the one-step prior at t; here a stand-in model
+    # "decodes" each state as an env frame: the posterior as frame t, the prior as frame t-1 (a prior that
+    # ignores the action), so the posterior finds the player always and the prior exactly where it stood still.
+    import types
+
+    import torch
+    prior_script = _results_script("pinpad_prior")
+    episode = _rewarded_episode()
+    env = fresh()
+    for x, y in ((0, 0), (15, 13), (4, 4), (9, 2)):  # corners, a pad cell, a floor cell (walls included)
+        env.player = (x, y)
+        assert prior_script.player_cells(env.render()[None]) == [y * 16 + x]
+    steps = np.arange(len(episode["reward"]))
+    frames = torch.tensor(episode["image"] / 255.0)
+    rssm = types.SimpleNamespace(img_step=lambda before, action: {"deter": before["deter"]})
+    wm = types.SimpleNamespace(rssm=rssm, decode_image=lambda states: frames[states["deter"].long()])
+    monkeypatch.setattr(prior_script, "posterior", lambda agent, episode: {
+        "deter": torch.tensor(steps), "stoch": torch.zeros(len(steps)), "logit": torch.zeros(len(steps))})
+    monkeypatch.setattr(prior_script, "episode_batch", lambda agent, episode: {
+        "action": torch.tensor(episode["action"])[None]})
+    found = prior_script.player_found(types.SimpleNamespace(wm=wm), [episode], stride=1)
+    cells = prior_script.player_cells(episode["image"])
+    moved = cells[1:] != cells[:-1]
+    assert 0 < moved.mean() < 1
+    assert found["player drawn in its cell: posterior"] == 1.0
+    assert found["player drawn in its cell: one-step prior"] == pytest.approx(1 - moved.mean())
+    assert found["player drawn in its cell: one-step prior, where it moved"] == 0.0
+    assert found["player drawn in its cell: one-step prior at the cell before, where it moved"] == 1.0

@@ -14,7 +14,9 @@ updates it prints, and appends to `--out` as a JSON line:
 - on the held-out episodes: the reward head on the posterior at the rewarded steps, on 256 samples of the
   one-step prior and on the open-loop prior before them (`pinpad_probe.imagined_reward`), and the KL from the
   posterior to the one-step prior at the rewarded steps and at all other steps, and by what the step shows
-  (`step_events`: the +10, a pad registered in the status bar, the history cleared, nothing of these).
+  (`step_events`: the +10, a pad registered in the status bar, the history cleared, nothing of these);
+- how often the decoded posterior and the decoded one-step prior draw the player in its cell, and where the
+  player moved, how often the prior draws it in the cell it left (`player_found`).
 
 `--set key=value` changes the config (e.g. the KL scale) as `director train` would. `--save` writes the
 trained world model with its optimiser state and update count; `--load` continues from such a file (its lines
@@ -39,6 +41,7 @@ import torch
 from director import config as cfg
 from director.bench import prepare
 from director.dists import kl_onehot
+from director.envs.pinpad import CELL, HEIGHT, WIDTH
 from director.replay import Replay
 
 try:  # the same folder's scripts
@@ -95,6 +98,38 @@ def step_events(episode: dict[str, np.ndarray], num_pads: int) -> np.ndarray:
     return np.array(events)
 
 
+def player_cells(images: np.ndarray) -> np.ndarray:
+    """[N] flat index (y · 16 + x) of the darkest world cell of each image [N, 64, 64, 3]: in an env frame the
+    player's cell, the only black one; in a decoded frame where the model draws the player."""
+    cells = images[:, :HEIGHT * CELL].astype(np.float32).reshape(len(images), HEIGHT, CELL, WIDTH, CELL, 3)
+    return cells.mean(axis=(2, 4, 5)).reshape(len(images), -1).argmin(axis=1)
+
+
+@torch.no_grad()
+def player_found(agent, episodes: list[dict[str, np.ndarray]], stride: int = 5) -> dict[str, float]:
+    """How often the decoded posterior at t and the decoded one-step prior at t (one sample, stepped from the
+    posterior at t-1 with the action taken) draw the player in its cell, at every `stride`-th step; and at the
+    steps where the player moved, how often the prior draws it where it was before (a prior that ignores the
+    action)."""
+    found = {"posterior": [], "one-step prior": [], "one-step prior, where it moved": [],
+             "one-step prior at the cell before, where it moved": []}
+    for episode in episodes:
+        post = posterior(agent, episode)
+        action = episode_batch(agent, episode)["action"][0]
+        steps = np.arange(1, len(episode["reward"]), stride)
+        truth = player_cells(episode["image"])
+        before = {k: post[k][steps - 1] for k in ("deter", "stoch", "logit")}
+        prior = agent.wm.rssm.img_step(before, action[steps])
+        drawn_post = player_cells(agent.wm.decode_image({k: post[k][steps] for k in ("deter", "stoch")}).numpy())
+        drawn_prior = player_cells(agent.wm.decode_image(prior).numpy())
+        moved = truth[steps] != truth[steps - 1]
+        found["posterior"] += list(drawn_post == truth[steps])
+        found["one-step prior"] += list(drawn_prior == truth[steps])
+        found["one-step prior, where it moved"] += list((drawn_prior == truth[steps])[moved])
+        found["one-step prior at the cell before, where it moved"] += list((drawn_prior == truth[steps - 1])[moved])
+    return {f"player drawn in its cell: {name}": float(np.mean(hits or [np.nan])) for name, hits in found.items()}
+
+
 @torch.no_grad()
 def evaluate(agent, episodes: list[dict[str, np.ndarray]], num_pads: int = 3, shift: int = 0) -> dict[str, float]:
     summary = imagined_reward(agent, episodes)
@@ -115,6 +150,8 @@ def evaluate(agent, episodes: list[dict[str, np.ndarray]], num_pads: int = 3, sh
     summary["KL(post||prior) elsewhere"] = float(np.mean(kl_elsewhere or [np.nan]))
     for event, values in kl_by_event.items():
         summary[f"KL(post||prior), {event} ({len(values)} steps)"] = float(np.mean(values or [np.nan]))
+    with torch.random.fork_rng():  # the samples drawn above, and the training after, stay as they were
+        summary.update(player_found(agent, episodes))
     return summary
 
 
