@@ -496,3 +496,13 @@ def test_the_prior_script_finds_the_player_in_env_frames_and_in_decoded_ones(mon
     assert found["player drawn in its cell: one-step prior"] == pytest.approx(1 - moved.mean())
     assert found["player drawn in its cell: one-step prior, where it moved"] == 0.0
     assert found["player drawn in its cell: one-step prior at the cell before, where it moved"] == 1.0
+    assert found["posterior decoded: squared error per frame at the player's cell"] == 0.0
+    # a decoded frame without the player: its cell's whole error (white for black: 4·4 pixels · 3 channels)
+    env.player = (9, 2)
+    frame = env.render()[None]
+    erased = frame / 255.0
+    erased[:, 8:12, 36:40] = 1.0
+    at_player, elsewhere = prior_script.player_cell_error(erased, frame)
+    assert at_player == [48.0] and elsewhere == [0.0]
+    at_player, elsewhere = prior_script.player_cell_error(np.roll(erased, 4, axis=2), frame)
+    assert at_player == [48.0] and elsewhere[0] > 0

@@ -15,8 +15,9 @@ updates it prints, and appends to `--out` as a JSON line:
   one-step prior and on the open-loop prior before them (`pinpad_probe.imagined_reward`), and the KL from the
   posterior to the one-step prior at the rewarded steps and at all other steps, and by what the step shows
   (`step_events`: the +10, a pad registered in the status bar, the history cleared, nothing of these);
-- how often the decoded posterior and the decoded one-step prior draw the player in its cell, and where the
-  player moved, how often the prior draws it in the cell it left (`player_found`).
+- how often the decoded posterior and the decoded one-step prior draw the player in its cell, where the
+  player moved how often the prior draws it in the cell it left, and how much of the decoded posterior's
+  squared error lies in the player's cell (`player_found`).
 
 `--set key=value` changes the config (e.g. the KL scale) as `director train` would. `--save` writes the
 trained world model with its optimiser state and update count; `--load` continues from such a file (its lines
@@ -105,14 +106,26 @@ def player_cells(images: np.ndarray) -> np.ndarray:
     return cells.mean(axis=(2, 4, 5)).reshape(len(images), -1).argmin(axis=1)
 
 
+def player_cell_error(decoded: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """([N], [N]): the squared error of decoded images [N, 64, 64, 3] in [0, 1] against env frames (uint8),
+    summed over the player's cell and over the rest of the image."""
+    error = ((decoded - frames / 255.0) ** 2).sum(axis=-1)
+    y, x = np.divmod(player_cells(frames), WIDTH)
+    rows = (np.arange(HEIGHT * CELL) // CELL)[None, :, None] == y[:, None, None]
+    cols = (np.arange(WIDTH * CELL) // CELL)[None, None, :] == x[:, None, None]
+    at_player = (error[:, :HEIGHT * CELL] * (rows & cols)).sum(axis=(1, 2))
+    return at_player, error.sum(axis=(1, 2)) - at_player
+
+
 @torch.no_grad()
 def player_found(agent, episodes: list[dict[str, np.ndarray]], stride: int = 5) -> dict[str, float]:
     """How often the decoded posterior at t and the decoded one-step prior at t (one sample, stepped from the
     posterior at t-1 with the action taken) draw the player in its cell, at every `stride`-th step; and at the
     steps where the player moved, how often the prior draws it where it was before (a prior that ignores the
-    action)."""
+    action); and the decoded posterior's squared error per frame at the player's cell and elsewhere."""
     found = {"posterior": [], "one-step prior": [], "one-step prior, where it moved": [],
              "one-step prior at the cell before, where it moved": []}
+    error_at_player, error_elsewhere = [], []
     for episode in episodes:
         post = posterior(agent, episode)
         action = episode_batch(agent, episode)["action"][0]
@@ -120,14 +133,21 @@ def player_found(agent, episodes: list[dict[str, np.ndarray]], stride: int = 5) 
         truth = player_cells(episode["image"])
         before = {k: post[k][steps - 1] for k in ("deter", "stoch", "logit")}
         prior = agent.wm.rssm.img_step(before, action[steps])
-        drawn_post = player_cells(agent.wm.decode_image({k: post[k][steps] for k in ("deter", "stoch")}).numpy())
+        decoded = agent.wm.decode_image({k: post[k][steps] for k in ("deter", "stoch")}).numpy()
+        drawn_post = player_cells(decoded)
+        at_player, elsewhere = player_cell_error(decoded, episode["image"][steps])
+        error_at_player += list(at_player)
+        error_elsewhere += list(elsewhere)
         drawn_prior = player_cells(agent.wm.decode_image(prior).numpy())
         moved = truth[steps] != truth[steps - 1]
         found["posterior"] += list(drawn_post == truth[steps])
         found["one-step prior"] += list(drawn_prior == truth[steps])
         found["one-step prior, where it moved"] += list((drawn_prior == truth[steps])[moved])
         found["one-step prior at the cell before, where it moved"] += list((drawn_prior == truth[steps - 1])[moved])
-    return {f"player drawn in its cell: {name}": float(np.mean(hits or [np.nan])) for name, hits in found.items()}
+    summary = {f"player drawn in its cell: {name}": float(np.mean(hits or [np.nan])) for name, hits in found.items()}
+    summary["posterior decoded: squared error per frame at the player's cell"] = float(np.mean(error_at_player))
+    summary["posterior decoded: squared error per frame elsewhere"] = float(np.mean(error_elsewhere))
+    return summary
 
 
 @torch.no_grad()
