@@ -450,7 +450,14 @@ def test_the_prior_script_trains_on_all_but_the_held_out_episodes_and_logs_each_
     saved = torch.load(weights)
     assert saved["updates"] == 1 and saved["optimizer"]["steps"] == 1
     monkeypatch.setattr("sys.argv", argv + ["--updates", "2", "--load", str(weights), "--save", str(more)])
+    saves, save = [], prior_script.save  # --save also writes at every line, so that a stopped run can continue
+
+    def recorded_save(agent, path, updates):
+        saves.append(updates)
+        save(agent, path, updates)
+    monkeypatch.setattr(prior_script, "save", recorded_save)
     prior_script.main()
+    assert saves == [2, 3, 3]
     assert [json.loads(line)["update"] for line in out.read_text().splitlines()] == [2, 3]
     assert torch.load(more)["updates"] == 3 and torch.load(more)["optimizer"]["steps"] == 3
     monkeypatch.setattr("sys.argv", argv + ["--updates", "0", "--load", str(weights), "--strip", str(strip)])

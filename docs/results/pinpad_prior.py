@@ -20,18 +20,19 @@ updates it prints, and appends to `--out` as a JSON line:
   squared error lies in the player's cell (`player_found`).
 
 `--set key=value` changes the config (e.g. the KL scale) as `director train` would. `--save` writes the
-trained world model with its optimiser state and update count; `--load` continues from such a file (its lines
-count on from the loaded updates, with batches drawn afresh) and `--updates 0` only evaluates it.
-`--action-shift 1` gives the one-step prior of the KL figures the previous step's action instead of the one
-taken (for a random agent an unrelated action: the KL then shows how much the prior draws from the action),
-and `--strip` writes a PNG:
-for the first rewarded steps and pad registrations of the held-out episodes, frames t-1 and t, the
-posterior at t and a sample of the one-step prior at t, decoded.
+trained world model with its optimiser state and update count, at every line and at the end; `--load`
+continues from such a file (its lines count on from the loaded updates, with batches drawn afresh) and
+`--updates 0` only evaluates it. `--action-shift 1` gives the one-step prior of the KL figures the previous
+step's action instead of the one taken (for a random agent an unrelated action: the KL then shows how much the
+prior draws from the action), and `--strip` writes a PNG: for the first rewarded steps and pad registrations
+of the held-out episodes, frames t-1 and t, the posterior at t and a sample of the one-step prior at t,
+decoded.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import pathlib
 import time
@@ -41,6 +42,7 @@ import torch
 
 from director import config as cfg
 from director.bench import prepare
+from director.checkpoint import atomic_write_bytes
 from director.dists import kl_onehot
 from director.envs.pinpad import CELL, HEIGHT, WIDTH
 from director.replay import Replay
@@ -197,6 +199,15 @@ def prior_strip(agent, episodes: list[dict[str, np.ndarray]], per_event: int = 3
     return (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
 
 
+def save(agent, path: pathlib.Path, updates: int) -> None:
+    """Writes the world model, its optimiser and the update count behind them (what `--load` reads), atomically:
+    a run stopped while saving keeps the previous file."""
+    buffer = io.BytesIO()
+    torch.save({"world_model": agent.wm.state_dict(), "optimizer": agent.wm.opt.state_dict(), "updates": updates},
+               buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("logdir", type=pathlib.Path, help="a run whose replay holds the episodes to train on")
@@ -207,7 +218,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--configs", nargs="+", default=["pinpad", "small"])
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--save", type=pathlib.Path, help="write the world model and its optimiser here at the end")
+    parser.add_argument("--save", type=pathlib.Path,
+                        help="write the world model and its optimiser here at every line and at the end")
     parser.add_argument("--load", type=pathlib.Path, help="continue from a file written by --save")
     parser.add_argument("--strip", type=pathlib.Path, help="write a PNG of prior and posterior at the end")
     parser.add_argument("--action-shift", type=int, default=0,
@@ -246,9 +258,10 @@ def main() -> None:
             log.write(json.dumps(row) + "\n")
             log.flush()
             print(json.dumps(row), flush=True)
+            if args.save and update:  # a stopped run continues from its last line with --load
+                save(agent, args.save, done + update)
     if args.save:
-        torch.save({"world_model": agent.wm.state_dict(), "optimizer": agent.wm.opt.state_dict(),
-                    "updates": done + args.updates}, args.save)
+        save(agent, args.save, done + args.updates)
     if args.strip:
         import imageio.v3 as iio
         args.strip.parent.mkdir(parents=True, exist_ok=True)
