@@ -32,7 +32,6 @@ decoded.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import pathlib
 import time
@@ -40,9 +39,9 @@ import time
 import numpy as np
 import torch
 
+from director import checkpoint
 from director import config as cfg
 from director.bench import prepare
-from director.checkpoint import atomic_write_bytes
 from director.dists import kl_onehot
 from director.envs.pinpad import CELL, HEIGHT, WIDTH
 from director.replay import Replay
@@ -101,21 +100,26 @@ def step_events(episode: dict[str, np.ndarray], num_pads: int) -> np.ndarray:
     return np.array(events)
 
 
+def world_cells(pixels: np.ndarray) -> np.ndarray:
+    """[N, 224, ...]: the world's pixels [N, 64, 64, ...] (the status bar dropped) grouped by cell (y · 16 + x),
+    each cell's CELL × CELL pixels flattened into one axis."""
+    cells = pixels[:, :HEIGHT * CELL].reshape(len(pixels), HEIGHT, CELL, WIDTH, CELL, *pixels.shape[3:])
+    cells = np.moveaxis(cells, 3, 2)  # [N, y, x, CELL, CELL, ...]
+    return cells.reshape(len(pixels), HEIGHT * WIDTH, CELL * CELL, *pixels.shape[3:])
+
+
 def player_cells(images: np.ndarray) -> np.ndarray:
     """[N] flat index (y · 16 + x) of the darkest world cell of each image [N, 64, 64, 3]: in an env frame the
     player's cell, the only black one; in a decoded frame where the model draws the player."""
-    cells = images[:, :HEIGHT * CELL].astype(np.float32).reshape(len(images), HEIGHT, CELL, WIDTH, CELL, 3)
-    return cells.mean(axis=(2, 4, 5)).reshape(len(images), -1).argmin(axis=1)
+    return world_cells(images.astype(np.float32)).mean(axis=(2, 3)).argmin(axis=1)
 
 
 def player_cell_error(decoded: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """([N], [N]): the squared error of decoded images [N, 64, 64, 3] in [0, 1] against env frames (uint8),
     summed over the player's cell and over the rest of the image."""
     error = ((decoded - frames / 255.0) ** 2).sum(axis=-1)
-    y, x = np.divmod(player_cells(frames), WIDTH)
-    rows = (np.arange(HEIGHT * CELL) // CELL)[None, :, None] == y[:, None, None]
-    cols = (np.arange(WIDTH * CELL) // CELL)[None, None, :] == x[:, None, None]
-    at_player = (error[:, :HEIGHT * CELL] * (rows & cols)).sum(axis=(1, 2))
+    per_cell = world_cells(error).sum(axis=2)
+    at_player = np.take_along_axis(per_cell, player_cells(frames)[:, None], axis=1)[:, 0]
     return at_player, error.sum(axis=(1, 2)) - at_player
 
 
@@ -202,10 +206,8 @@ def prior_strip(agent, episodes: list[dict[str, np.ndarray]], per_event: int = 3
 def save(agent, path: pathlib.Path, updates: int) -> None:
     """Writes the world model, its optimiser and the update count behind them (what `--load` reads), atomically:
     a run stopped while saving keeps the previous file."""
-    buffer = io.BytesIO()
-    torch.save({"world_model": agent.wm.state_dict(), "optimizer": agent.wm.opt.state_dict(), "updates": updates},
-               buffer)
-    atomic_write_bytes(path, buffer.getvalue())
+    checkpoint.save(path, {"world_model": agent.wm.state_dict(), "optimizer": agent.wm.opt.state_dict(),
+                           "updates": updates})
 
 
 def main() -> None:
@@ -228,7 +230,7 @@ def main() -> None:
     agent, config = world_model_agent(args.configs, dict(item.split("=", 1) for item in args.set), args.seed)
     done = 0  # updates behind the loaded model
     if args.load:
-        saved = torch.load(args.load)
+        saved = checkpoint.load(args.load)
         agent.wm.load_state_dict(saved["world_model"])
         agent.wm.opt.load_state_dict(saved["optimizer"])
         done = saved["updates"]
