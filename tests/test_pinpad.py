@@ -513,3 +513,28 @@ def test_the_prior_script_finds_the_player_in_env_frames_and_in_decoded_ones(mon
     assert at_player == [48.0] and elsewhere == [0.0]
     at_player, elsewhere = prior_script.player_cell_error(np.roll(erased, 4, axis=2), frame)
     assert at_player == [48.0] and elsewhere[0] > 0
+
+
+def test_the_warm_start_script_puts_a_saved_world_model_into_a_directors_checkpoint(tmp_path):
+    # docs/results/pinpad_warm_start.py: the world model trained alone by pinpad_prior.py (a Dreamer agent's)
+    # goes into a Director run's checkpoint, weights and optimiser, and the agent loads it; a world model of
+    # other sizes is refused.
+    import torch
+
+    from director import config as cfg
+    from director.bench import prepare
+    prior_script, warm = _results_script("pinpad_prior"), _results_script("pinpad_warm_start")
+    alone, _ = prior_script.world_model_agent(["pinpad", "debug"], {}, seed=1)
+    batch = prepare(cfg.build(["pinpad", "debug"], {"task": "pinpad_three", "agent": "dreamer", "seed": 1}))[1]
+    alone.update(batch)
+    prior_script.save(alone, tmp_path / "wm.pt", updates=1)
+    config = cfg.build(["pinpad", "debug"], {"task": "pinpad_three", "agent": "director", "seed": 2})
+    director = prepare(config)[0]
+    state = warm.warm_start({"agent": director.state_dict(), "updates": 0}, torch.load(tmp_path / "wm.pt"))
+    director.load_state_dict(state["agent"])
+    for key, value in alone.wm.state_dict().items():
+        assert torch.equal(director.wm.state_dict()[key], value), key
+    assert director.wm.opt.state_dict()["steps"] == 1
+    other = prepare(cfg.build(["pinpad", "small"], {"task": "pinpad_three", "agent": "director"}))[0]
+    with pytest.raises(SystemExit, match=r"wm\.\S+: the run has \[\d+.*\], the saved world model \["):
+        warm.warm_start({"agent": other.state_dict(), "updates": 0}, torch.load(tmp_path / "wm.pt"))
