@@ -419,7 +419,8 @@ def test_the_prior_script_steps_the_prior_as_the_world_model_loss_does(tmp_path)
     summary = prior_script.evaluate(agent, [episode])
     assert set(summary) >= {"posterior reward head where rewarded", "KL(post||prior) at rewarded steps",
                             "one-step prior before a reward: share of samples > 5"}
-    assert all(np.isfinite(v) for v in summary.values()), summary  # step 18 has 16 steps before it
+    # step 18 has 16 steps before it; an untrained prior draws no green floor, so no reward head on such samples
+    assert all(np.isfinite(v) for k, v in summary.items() if not k.endswith("on those")), summary
 
 
 def test_the_prior_script_trains_on_all_but_the_held_out_episodes_and_logs_each_interval(tmp_path, monkeypatch,
@@ -469,7 +470,8 @@ def test_the_prior_script_trains_on_all_but_the_held_out_episodes_and_logs_each_
         if load:
             agent.wm.load_state_dict(saved["world_model"])
         summary = prior_script.evaluate(agent, [_rewarded_episode()])
-        assert (summary == {k: v for k, v in row.items() if k in summary}) == same
+        logged = {k: v for k, v in row.items() if k in summary}
+        assert (json.dumps(summary, sort_keys=True) == json.dumps(logged, sort_keys=True)) == same  # NaN alike
     import imageio.v3 as iio
     assert iio.imread(strip).shape == (3 * 64, 4 * 64, 3)  # the rewarded step and the two registrations
 
@@ -538,3 +540,39 @@ def test_the_warm_start_script_puts_a_saved_world_model_into_a_directors_checkpo
     other = prepare(cfg.build(["pinpad", "small"], {"task": "pinpad_three", "agent": "director"}))[0]
     with pytest.raises(SystemExit, match=r"wm\.\S+: the run has \[\d+.*\], the saved world model \["):
         warm.warm_start({"agent": other.state_dict(), "updates": 0}, torch.load(tmp_path / "wm.pt"))
+
+
+def test_the_prior_script_tells_the_countdown_floor_and_whether_the_prior_draws_it(monkeypatch):
+    # pinpad_prior.green_floor reads the light-green floor of the countdown after a +10 from a frame, whatever
+    # pad the player stands on (pad 2 is tinted green too); countdown_foreseen counts the one-step prior's
+    # samples that draw it at the rewarded steps. Stand-in models "decode" each state as an env frame.
+    import types
+
+    import torch
+    prior_script = _results_script("pinpad_prior")
+    episode = _rewarded_episode()
+    green = prior_script.green_floor(episode["image"] / 255.0)
+    assert list(np.nonzero(green)[0]) == list(range(18, 28))  # the +10 at step 18, the teleport at 28
+    env = fresh()
+    env.player = (7, 10)  # on pad 2
+    assert not prior_script.green_floor(env.render()[None] / 255.0)[0]
+    frames = torch.tensor(episode["image"] / 255.0)
+    steps = torch.arange(len(frames), dtype=torch.float32)
+    monkeypatch.setattr(prior_script, "posterior", lambda agent, episode: {
+        "deter": steps[:, None], "stoch": torch.zeros(len(steps), 1), "logit": torch.zeros(len(steps), 1)})
+    monkeypatch.setattr(prior_script, "episode_batch", lambda agent, episode: {
+        "action": torch.tensor(episode["action"])[None]})
+    for ahead, share in ((1, 1.0), (0, 0.0)):  # a prior that foresees frame t, and one that repeats frame t-1
+        rssm = types.SimpleNamespace(img_step=lambda before, action, ahead=ahead: {
+            "deter": before["deter"] + ahead, "stoch": before["stoch"]})
+        wm = types.SimpleNamespace(
+            rssm=rssm, decode_image=lambda states: frames[states["deter"][:, 0].long()],
+            predict=lambda states, head: torch.tensor(episode["reward"])[states["deter"][:, 0].long()])
+        found = prior_script.countdown_foreseen(types.SimpleNamespace(wm=wm), [episode], samples=4)
+        name = "one-step prior before a reward"
+        assert found[f"{name}: share of samples drawing the green floor"] == share
+        on_drawn, on_others = (found[f"{name}: mean reward head {k}"] for k in ("on those", "on the others"))
+        if ahead:
+            assert on_drawn == 10.0 and np.isnan(on_others)
+        else:
+            assert np.isnan(on_drawn) and on_others == 0.0

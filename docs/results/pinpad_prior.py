@@ -18,6 +18,8 @@ updates it prints, and appends to `--out` as a JSON line:
 - how often the decoded posterior and the decoded one-step prior draw the player in its cell, where the
   player moved how often the prior draws it in the cell it left, and how much of the decoded posterior's
   squared error lies in the player's cell (`player_found`).
+- at the rewarded steps, how many of the one-step prior's samples draw the green floor that the +10 turns
+  on, and the reward head on those and on the others (`countdown_foreseen`).
 
 `--set key=value` changes the config (e.g. the KL scale) as `director train` would. `--save` writes the
 trained world model with its optimiser state and update count, at every line and at the end; `--load`
@@ -43,7 +45,7 @@ from director import checkpoint
 from director import config as cfg
 from director.bench import prepare
 from director.dists import kl_onehot
-from director.envs.pinpad import CELL, HEIGHT, WIDTH
+from director.envs.pinpad import CELL, FLOOR, GREEN_FLOOR, HEIGHT, LAYOUTS, WIDTH, build_tiles
 from director.replay import Replay
 
 try:  # the same folder's scripts
@@ -124,6 +126,40 @@ def player_cell_error(decoded: np.ndarray, frames: np.ndarray) -> tuple[np.ndarr
 
 
 @torch.no_grad()
+def green_floor(images: np.ndarray, layout: str = "three") -> np.ndarray:
+    """[N] bool: whether images [N, 64, 64, 3] in [0, 1] show the light-green floor of the countdown after a
+    +10: over the layout's empty floor cells, green exceeds red and blue by more than half of its margin
+    there (white floor: 0; the countdown's: 32/255)."""
+    floor = build_tiles(LAYOUTS[layout]).ravel() == FLOOR
+    cells = world_cells(images)[:, floor]  # [N, floor cells, CELL², 3]
+    tint = (cells[..., 1] - (cells[..., 0] + cells[..., 2]) / 2).mean(axis=(1, 2))
+    return tint > (GREEN_FLOOR[1] - GREEN_FLOOR[0]) / 255 / 2
+
+
+@torch.no_grad()
+def countdown_foreseen(agent, episodes: list[dict[str, np.ndarray]], samples: int = 256) -> dict[str, float]:
+    """At the rewarded steps: the share of one-step prior samples (from the posterior at t-1, with the action
+    taken) whose decoded frame shows the countdown's green floor, which the +10 turns on, and the reward head's
+    mean on those samples and on the others: whether the prior fails to foresee the event or the reward
+    head fails to read it from the prior's states."""
+    drawn, on_drawn, on_others = [], [], []
+    for episode in episodes:
+        post = posterior(agent, episode)
+        action = episode_batch(agent, episode)["action"][0]
+        for t in np.nonzero(episode["reward"] > 0)[0]:
+            before = {k: post[k][t - 1:t].expand(samples, *post[k].shape[1:]) for k in ("deter", "stoch", "logit")}
+            prior = agent.wm.rssm.img_step(before, action[t:t + 1].expand(samples, -1))
+            green = green_floor(agent.wm.decode_image(prior).float().numpy())
+            reward = agent.wm.predict({k: prior[k] for k in ("deter", "stoch")}, "reward").float().numpy()
+            drawn.append(green.mean())
+            on_drawn += list(reward[green])
+            on_others += list(reward[~green])
+    name = "one-step prior before a reward"
+    return {f"{name}: share of samples drawing the green floor": float(np.mean(drawn or [np.nan])),
+            f"{name}: mean reward head on those": float(np.mean(on_drawn or [np.nan])),
+            f"{name}: mean reward head on the others": float(np.mean(on_others or [np.nan]))}
+
+
 def player_found(agent, episodes: list[dict[str, np.ndarray]], stride: int = 5) -> dict[str, float]:
     """How often the decoded posterior at t and the decoded one-step prior at t (one sample, stepped from the
     posterior at t-1 with the action taken) draw the player in its cell, at every `stride`-th step; and at the
@@ -178,6 +214,7 @@ def evaluate(agent, episodes: list[dict[str, np.ndarray]], num_pads: int = 3, sh
         summary[f"KL(post||prior), {event} ({len(values)} steps)"] = float(np.mean(values or [np.nan]))
     with torch.random.fork_rng():  # the samples drawn above, and the training after, stay as they were
         summary.update(player_found(agent, episodes))
+        summary.update(countdown_foreseen(agent, episodes))
     return summary
 
 
