@@ -125,7 +125,6 @@ def player_cell_error(decoded: np.ndarray, frames: np.ndarray) -> tuple[np.ndarr
     return at_player, error.sum(axis=(1, 2)) - at_player
 
 
-@torch.no_grad()
 def green_floor(images: np.ndarray, layout: str = "three") -> np.ndarray:
     """[N] bool: whether images [N, 64, 64, 3] in [0, 1] show the light-green floor of the countdown after a
     +10: over the layout's empty floor cells, green exceeds red and blue by more than half of its margin
@@ -160,6 +159,7 @@ def countdown_foreseen(agent, episodes: list[dict[str, np.ndarray]], samples: in
             f"{name}: mean reward head on the others": float(np.mean(on_others or [np.nan]))}
 
 
+@torch.no_grad()
 def player_found(agent, episodes: list[dict[str, np.ndarray]], stride: int = 5) -> dict[str, float]:
     """How often the decoded posterior at t and the decoded one-step prior at t (one sample, stepped from the
     posterior at t-1 with the action taken) draw the player in its cell, at every `stride`-th step; and at the
