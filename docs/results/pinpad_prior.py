@@ -49,12 +49,12 @@ from director.envs.pinpad import CELL, FLOOR, GREEN_FLOOR, HEIGHT, LAYOUTS, WIDT
 from director.replay import Replay
 
 try:  # the same folder's scripts
-    from pinpad_probe import episode_batch, imagined_reward, posterior
+    from pinpad_probe import episode_batch, imagined_reward, one_step_prior, posterior
     from pinpad_visits import history_in_status_bar
 except ImportError:  # run from elsewhere
     import sys
     sys.path.insert(0, str(pathlib.Path(__file__).parent))
-    from pinpad_probe import episode_batch, imagined_reward, posterior
+    from pinpad_probe import episode_batch, imagined_reward, one_step_prior, posterior
     from pinpad_visits import history_in_status_bar
 
 TRAIN_METRICS = ("kl", "wmkl_scale_mean", "image_loss_mean", "reward_loss_mean", "model_loss_mean",
@@ -146,8 +146,7 @@ def countdown_foreseen(agent, episodes: list[dict[str, np.ndarray]], samples: in
         post = posterior(agent, episode)
         action = episode_batch(agent, episode)["action"][0]
         for t in np.nonzero(episode["reward"] > 0)[0]:
-            before = {k: post[k][t - 1:t].expand(samples, *post[k].shape[1:]) for k in ("deter", "stoch", "logit")}
-            prior = agent.wm.rssm.img_step(before, action[t:t + 1].expand(samples, -1))
+            prior = one_step_prior(agent, post, action, t, samples)
             green = green_floor(agent.wm.decode_image(prior).float().numpy())
             reward = agent.wm.predict({k: prior[k] for k in ("deter", "stoch")}, "reward").float().numpy()
             drawn.append(green.mean())

@@ -119,6 +119,12 @@ def probe(agent, episodes: list[dict[str, np.ndarray]], pads) -> dict[str, float
 
 
 @torch.no_grad()
+def one_step_prior(agent, post: dict[str, torch.Tensor], action: torch.Tensor, t: int, samples: int) -> dict:
+    """`samples` draws of the one-step prior at step t, stepped from the posterior at t-1 with action[t]."""
+    before = {k: post[k][t - 1:t].expand(samples, *post[k].shape[1:]) for k in ("deter", "stoch", "logit")}
+    return agent.wm.rssm.img_step(before, action[t:t + 1].expand(samples, -1))
+
+
 def imagined_reward(agent, episodes: list[dict[str, np.ndarray]], samples: int = 256,
                     depths: tuple[int, ...] = (1, 4, 16)) -> dict[str, float]:
     """The reward head where the env gave +10, on the posterior and on prior states imagined towards it."""
@@ -131,8 +137,7 @@ def imagined_reward(agent, episodes: list[dict[str, np.ndarray]], samples: int =
         post = posterior(agent, episode)
         action = episode_batch(agent, episode)["action"][0]  # action[t] is the one that led to s_t
         for t in np.nonzero(episode["reward"] > 0)[0]:
-            before = {k: post[k][t - 1:t].expand(samples, *post[k].shape[1:]) for k in ("deter", "stoch", "logit")}
-            reward = predict(wm.rssm.img_step(before, action[t:t + 1].expand(samples, -1)))
+            reward = predict(one_step_prior(agent, post, action, t, samples))
             hits.append(float((reward > 5).float().mean()))
             prior_mean.append(float(reward.mean()))
             for d in depths:

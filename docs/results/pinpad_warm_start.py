@@ -46,9 +46,9 @@ def main() -> None:
     parser.add_argument("world_model", type=pathlib.Path, help="a file written by pinpad_prior.py --save")
     args = parser.parse_args()
     paths = CheckpointDir(args.logdir / "checkpoints").paths()
-    path = paths[-1] if paths else None
-    if path is None:
+    if not paths:
         raise SystemExit(f"{args.logdir} has no checkpoint; run `director train` on it first")
+    path = paths[-1]
     state = checkpoint.load(path)
     if state["updates"]:
         raise SystemExit(f"{path} is after {state['updates']} updates; warm-start a run before its first one")
