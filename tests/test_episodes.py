@@ -90,6 +90,23 @@ def test_video_of_env_0s_next_episode_with_the_policy_images_beside_the_frames()
     assert not recorder.recording(frame_obs(20, first=True))  # one episode per request
 
 
+def test_a_video_due_or_half_recorded_at_a_stop_is_due_again_after_the_resume():
+    due, half, done = (VideoRecorder(("image",)) for _ in range(3))
+    due.wanted = True
+    half.wanted = True
+    half.recording(frame_obs(0, first=True))  # recording, not finished
+    half.add(frame_obs(0, first=True), {"action": np.zeros((2, 5))})
+    assert half.frames is not None and not half.wanted
+    for source in (due, half):
+        resumed = VideoRecorder(("image",))
+        resumed.load_state_dict(source.state_dict())
+        assert not resumed.recording(frame_obs(1))  # mid-episode: waits for a start
+        assert resumed.recording(frame_obs(2, first=True))
+    resumed = VideoRecorder(("image",))
+    resumed.load_state_dict(done.state_dict())
+    assert not resumed.recording(frame_obs(2, first=True))  # nothing was due
+
+
 def test_side_by_side_repeats_a_grey_image_over_the_frame_channels():
     frame = np.zeros((2, 3, 3), np.uint8)
     out = side_by_side(frame, np.ones((2, 3, 1), np.float32))

@@ -19,7 +19,7 @@ from director.run.state import Attribute, CudaRNG, RunState, Saved, TorchRNG, ch
 
 class RunCheckpoints:
     """The checkpoints of `trainer` (director/run/train.py: its counters `step` and `logged_step`, learner, step
-    clocks, agents, replays, driver, episode statistics and pending metrics) in `checkpoints`, with the run's
+    clocks, agents, replays, driver, episode statistics, pending metrics and videos) in `checkpoints`, with the run's
     `config` saved alongside for its readers."""
 
     def __init__(self, trainer: Any, checkpoints: CheckpointDir, config: dict | None, device: str | torch.device):
@@ -39,6 +39,7 @@ class RunCheckpoints:
         self.state.add(config=Saved(config), missing=keep)
         if t.eval_replay is not None:
             self.state.add(eval_replay=t.eval_replay, missing=keep, local=True)
+        self.state.add(videos=t.videos, missing=keep, local=True)
 
     def state_dict(self) -> dict[str, Any] | None:
         """The checkpoint's contents (on several ranks: a collective, None on all ranks but the lead)."""

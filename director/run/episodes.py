@@ -141,6 +141,14 @@ class VideoRecorder:
         self.frames = None
         return videos
 
+    def state_dict(self) -> dict[str, bool]:
+        """A video due, or recorded in part, when the run stops is due again after it resumes (whose envs
+        start new episodes)."""
+        return {"wanted": self.wanted or self.frames is not None}
+
+    def load_state_dict(self, state: dict[str, bool]) -> None:
+        self.wanted, self.frames = bool(state["wanted"]), None
+
 
 class ShortEpisodes(ConfigError):
     """Most episodes are shorter than `replay.chunk`, so the replay would keep almost none of them."""
