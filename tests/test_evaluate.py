@@ -81,6 +81,19 @@ def test_random_agent_eval_writes_a_reproducible_summary(random_run, capsys):
     assert summary(random_run)["returns"] == returns
 
 
+def test_eval_runs_on_the_threads_asked_for_and_refuses_a_negative_count(random_run, capsys):
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "1", "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(SystemExit):
+        cli.main(["eval", "--logdir", str(random_run), "--threads", "-1"])
+    assert "--threads must be >= 0, got -1" in capsys.readouterr().err
+
+
 def test_dreamer_eval_with_an_older_checkpoint_another_task_and_video(dreamer_run):
     older = CheckpointDir(dreamer_run / "checkpoints").paths()[0]
     state = torch.load(older, weights_only=True)

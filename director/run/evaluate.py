@@ -166,9 +166,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                              "LOGDIR does not need the logdir's lock, e.g. while training continues")
     parser.add_argument("--seed", type=int, default=None,
                         help="seed of the eval envs and of sampling (default: the run's seed + 1)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads, e.g. 1 beside a training run (default 0: torch's default)")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.threads < 0:
+        parser.error(f"--threads must be >= 0, got {args.threads}")
     return args
 
 
@@ -202,6 +206,8 @@ def _evaluate(args: argparse.Namespace, device: torch.device, out: pathlib.Path,
         overrides["greedy_manager"] = True
     config = config.update(overrides, source="director eval")
     torch.manual_seed(seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     driver = make_driver(config, amount=min(args.episodes, config.env.amount))
     try:
         agent = make_agent(config, driver.obs_space, driver.act_space, device)
