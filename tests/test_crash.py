@@ -277,14 +277,15 @@ def test_checkpoint_restores_every_part_of_the_training_state(tmp_path):
     state = first.state_dict()
     assert first.learner.updates > 1 and first.driver.state is not None
     assert list(state) == ["step", "updates", "every", "agent", "random_agent", "replay", "torch_rng", "logged_step",
-                           "nonfinite_updates", "driver", "episodes", "pending", "cuda_rng", "config", "eval_replay"]
+                           "nonfinite_updates", "driver", "episodes", "pending", "cuda_rng", "config", "eval_replay",
+                           "videos"]
 
     second = build(config, logdir)
     assert second.restore()
     assert_same(second.state_dict()["agent"], state["agent"], "agent")  # weights, Adam, norms, counters
     assert torch.equal(torch.get_rng_state(), rng)
     for name in ("step", "updates", "nonfinite_updates", "logged_step", "every", "episodes", "pending",
-                 "driver", "config"):
+                 "driver", "config", "videos"):
         assert_same(second.state_dict()[name], state[name], name)
     assert_same(second.replay.sample(4), first.replay.sample(4), "replay sample")
     assert_same(second.eval_replay.sample(4), first.eval_replay.sample(4), "eval replay sample")

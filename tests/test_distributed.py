@@ -385,7 +385,8 @@ def test_a_killed_rank_stops_the_run_with_a_clear_error_and_torchrun_resumes_it(
     state = torch.load(logdir / "checkpoints" / f"ckpt_{last + 48:012d}.pt", weights_only=True)
     assert state["step"] == last + 48 and state["world"]["size"] == 2
     rank1 = state["world"]["ranks"][0]
-    assert set(rank1) == {"random_agent", "replay", "torch_rng", "driver", "episodes", "pending", "cuda_rng"}
+    assert set(rank1) == {"random_agent", "replay", "torch_rng", "driver", "episodes", "pending", "cuda_rng",
+                          "videos"}
     assert not torch.equal(rank1["torch_rng"], state["torch_rng"])  # each rank its own random streams
     for rank in range(2):  # both shards were kept and grew
         assert len(list((logdir / "replay" / f"rank{rank}").glob("*.npz"))) > shards[rank]
