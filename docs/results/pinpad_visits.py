@@ -4,7 +4,8 @@
 
 A pad is drawn in full colour while the player stands on it and tinted otherwise, so the frames in
 `LOGDIR/replay/*.npz` tell which pad the player was on at every step. Episodes are listed in the order
-they finished (file names start with a timestamp). Prints, per episode: its length (a shorter one was
+they finished (file names start with a timestamp) and numbered from 1, as in docs/results.md's tables.
+Prints, per episode: its length (a shorter one was
 ended by a stop of the run, docs/troubleshooting.md), the pads visited, the steps spent
 on each, how often the player entered each prefix of the target sequence (1 → 2, 1 → 2 → 3, ...; the last one
 is a reward), and the reward.
@@ -93,7 +94,7 @@ def main(argv=None) -> None:
     for logdir in args.logdirs:
         print(f"== {logdir}")
         visited_counts = []
-        for i, path in enumerate(sorted((logdir / "replay").glob("*.npz"))):
+        for number, path in enumerate(sorted((logdir / "replay").glob("*.npz")), start=1):
             with np.load(path) as episode:
                 labels = pad_under_player(episode["image"], pads)
                 reward = float(episode["reward"].sum())
@@ -103,7 +104,7 @@ def main(argv=None) -> None:
             visited_counts.append(len(visited))
             prefixes = prefix_counts(entered_pads(labels), len(pads))
             shown = ", ".join(f"1-{k + 2}: {c}" for k, c in enumerate(prefixes))
-            print(f"episode {i:3d} ({length} steps): pads {visited or '-'} steps on pads {steps} "
+            print(f"episode {number:3d} ({length} steps): pads {visited or '-'} steps on pads {steps} "
                   f"prefixes {shown} reward {reward:g}")
         counts = np.array(visited_counts)
         print(f"episodes {len(counts)}; distinct pads per episode: mean {counts.mean():.2f}, "
