@@ -344,7 +344,7 @@ def check_values(config: Config) -> None:
     need(config.agent in AGENTS, "agent", ", ".join(AGENTS))
     need(config.precision in PRECISIONS, "precision", ", ".join(PRECISIONS))
     need(re.fullmatch(r"auto|cpu|cuda(:\d+)?", config.device) is not None, "device", "auto, cpu, cuda, cuda:N")
-    need(config.env.parallel in ("process", "none"), "env.parallel", "process, none")
+    need(config.env.parallel in ("auto", "process", "none"), "env.parallel", "auto, process, none")
     need(config.env.amount >= 1, "env.amount", "an integer >= 1")
     need(config.batch_size >= 1, "batch_size", "an integer >= 1")
     need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")

@@ -73,7 +73,7 @@ keys:
 
   # --- env
   env.amount: 'number of envs stepped together'
-  env.parallel: 'process (each env in a worker process) or none (in this process)'
+  env.parallel: 'process (each env in a worker process), none (in this process) or auto (none for suites that step faster in this process, Pin Pad; process for the rest)'
   env.repeat: 'action repeat (frame skip); rewards of the repeated steps are summed'
   env.size: 'image size [height, width] the envs render or resize to'
   env.camera: 'Control Suite camera id; -1: the suite''s default camera'

@@ -24,7 +24,7 @@ defaults:
 
   env:
     amount: 4
-    parallel: process        # process | none
+    parallel: auto           # auto | process | none; auto: none for Pin Pad, process for the rest
     repeat: 1
     size: [64, 64]
     camera: -1

@@ -5,6 +5,7 @@ import torch
 
 from director import config as cfg
 from director.envs import EnvError
+from director.run import build
 from director.run.build import env_options, make_driver, resolve_device, settings
 
 
@@ -35,3 +36,41 @@ def test_device_resolution():
     if not torch.cuda.is_available():
         with pytest.raises(cfg.ConfigError, match="CUDA is not available; use --device cpu or auto"):
             resolve_device("cuda:0")
+
+
+@pytest.mark.parametrize("task, parallel, processes", [
+    ("pinpad_three", "auto", False), ("gym:CartPole-v1", "auto", True), ("custom:mine", "auto", True),
+    ("pinpad_three", "process", True), ("gym:CartPole-v1", "none", False)])
+def test_auto_runs_pinpad_in_this_process_and_other_suites_in_workers(task, parallel, processes):
+    assert build.env_processes(config(task=task, **{"env.parallel": parallel})) is processes
+
+
+def test_threads_0_take_one_thread_beside_env_workers_and_torchs_default_without_them():
+    default = torch.get_num_threads()
+    try:
+        torch.set_num_threads(3)
+        build.setup_torch(config(threads=0, **{"env.parallel": "auto"}))  # Pin Pad in this process: left as it is
+        assert torch.get_num_threads() == 3
+        build.setup_torch(config(threads=0, task="gym:CartPole-v1", **{"env.parallel": "auto"}))
+        assert torch.get_num_threads() == 1
+        build.setup_torch(config(threads=2, task="gym:CartPole-v1", **{"env.parallel": "auto"}))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(default)
+
+
+def test_env_parallel_accepts_auto_process_and_none_only():
+    with pytest.raises(cfg.ConfigError, match="env.parallel='threads' is not accepted; accepted: auto, process, none"):
+        cfg.check_values(config(**{"env.parallel": "threads"}))
+
+
+def test_the_run_says_its_device_threads_envs_and_precision():
+    run = config(**{"env.parallel": "auto"})
+    with make_driver(run, amount=1) as driver:
+        agent = build.make_agent(run, driver.obs_space, driver.act_space, torch.device("cpu"))
+    threads = torch.get_num_threads()
+    said = build.how_it_computes(run, torch.device("cpu"), agent)
+    assert said == f"cpu, {threads} torch thread(s), envs in this process, precision float32 (set in the config)"
+    gym_run = config(task="gym:CartPole-v1", **{"env.parallel": "auto"})
+    assert build.how_it_computes(gym_run, torch.device("cpu"), object()) == \
+        f"cpu, {threads} torch thread(s), envs in worker processes"

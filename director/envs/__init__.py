@@ -38,6 +38,7 @@ class Suite:
     modules: tuple[str, ...] = ()    # modules that must be importable
     system: str = ""                 # system packages it needs, for the hint
     episode_metrics: str = ""        # "module:Class" of metrics over its finished episodes (Crafter's score)
+    in_process: bool = False         # steps faster in the training process than through a worker's pipe
 
     def missing(self) -> list[str]:
         return [m for m in self.modules if importlib.util.find_spec(m) is None]
@@ -107,6 +108,7 @@ register(Suite(
     pattern=r"pinpad_(three|four|five|six|seven|eight)",
     factory="director.envs.pinpad:make",
     tasks=tuple(f"pinpad_{n}" for n in ("three", "four", "five", "six", "seven", "eight")),
+    in_process=True,  # docs/benchmarks.md: 205,000 steps/s in process, 9,100 through 4 worker processes
 ))
 
 # Suites with optional dependencies. Their modules import the heavy packages only

@@ -19,7 +19,7 @@ from director import checkpoint as ckpt
 from director import config as cfg
 from director import distributed
 from director.agent import Agent, RandomAgent
-from director.envs import episode_metrics, make_env, maker_options
+from director.envs import episode_metrics, find_suite, make_env, maker_options
 from director.hardware import keep_freed_memory
 from director.lock import LogdirLock, LogdirLocked
 from director.logger import Logger
@@ -60,16 +60,35 @@ def resolve_device(name: str) -> torch.device:
         raise cfg.ConfigError(f"device '{name}': {error}; accepted: auto, cpu, cuda, cuda:N") from None
 
 
+def env_processes(config) -> bool:
+    """Whether the envs run in worker processes: `env.parallel` process or none; auto picks this process
+    for suites that step faster in it than through a worker's pipe (Pin Pad) and workers for the rest."""
+    if config.env.parallel == "auto":
+        return not find_suite(config.task).in_process
+    return config.env.parallel == "process"
+
+
+def how_it_computes(config, device: torch.device, agent) -> str:
+    """The device, torch's threads, where the envs step, and the precision with its reason, in words."""
+    envs = "in worker processes" if env_processes(config) else "in this process"
+    text = f"{device}, {torch.get_num_threads()} torch thread(s), envs {envs}"
+    if hasattr(agent, "precision"):  # the random agent computes nothing
+        text += f", precision {'float32' if agent.precision == '32' else 'bf16'} ({agent.precision_reason})"
+    return text
+
+
 def setup_torch(config, where: distributed.World | None = None) -> torch.device:
     """Seeds torch, sets its threads and the allocator (hardware.keep_freed_memory), resolves `config.device`.
 
-    On rank `where.rank` of several: the rank's seed, the local rank's GPU, and without `threads` or
+    `threads` 0: one thread when env workers run in processes (two threads that share a core with a busy
+    process wait for each other, docs/benchmarks.md), else torch's default (the cores). On rank
+    `where.rank` of several: the rank's seed, the local rank's GPU, and without `threads` or
     OMP_NUM_THREADS an equal share of the machine's cores.
     """
     where = where or distributed.World()
     torch.manual_seed(distributed.rank_seed(config.seed, where.rank))
     keep_freed_memory()
-    threads = config.threads or (1 if config.env.parallel == "process" else 0)
+    threads = config.threads or (1 if env_processes(config) else 0)
     if not threads and where.size > 1 and "OMP_NUM_THREADS" not in os.environ:
         threads = max(1, (os.cpu_count() or 1) // where.local_size)
     if threads:
@@ -94,7 +113,7 @@ def make_driver(config, amount: int | None = None, env_fn=None, seed: int | None
     options = env_options(config) | ({"env_fn": env_fn} if env_fn is not None else {})
     make = functools.partial(make_env, config.task, **options)
     e = config.env
-    return Driver([make] * (amount or e.amount), parallel=e.parallel == "process", restart=e.restart,
+    return Driver([make] * (amount or e.amount), parallel=env_processes(config), restart=e.restart,
                   timeout=e.timeout, seed=config.seed if seed is None else seed, max_failures=e.max_failures,
                   backoff=e.backoff)
 
@@ -215,6 +234,8 @@ def _train(config, logdir: pathlib.Path, device: torch.device, env_fn=None) -> N
     driver = make_driver(config, env_fn=env_fn, seed=distributed.rank_seed(config.seed, where.rank))
     try:
         trainer = build_trainer(config, logdir, logger, driver, device)
+        if where.lead:
+            print(f"[train] {how_it_computes(config, device, trainer.agent)}")
         trainer.restore()
         distributed.from_lead(lambda: _prepare_logdir(config, logdir))  # before any rank writes to it
         trainer.run()
