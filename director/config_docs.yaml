@@ -63,7 +63,7 @@ keys:
   seed: 'seed of torch, the replay, the random agent and the envs'
   device: 'auto (CUDA when available), cpu, cuda or cuda:N'
   precision: 'auto (bf16 autocast where the device computes it natively, else float32), 32 or bf16; distribution outputs and critics stay float32'
-  threads: 'torch threads; 0: one when env workers run in processes, else torch''s default'
+  threads: 'torch threads; 0: the cores (shared among the ranks of a machine) less one for each env worker process, at least one; OMP_NUM_THREADS wins'
   compile: 'torch.compile the RSSM steps and every network: faster steps after a slow first one'
   batch_size: 'sequences per training batch (B); under torchrun each process samples its own'
 

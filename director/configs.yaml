@@ -15,7 +15,7 @@ defaults:
   seed: 0
   device: auto               # auto | cpu | cuda | cuda:N
   precision: auto            # auto | '32' | bf16 (autocast); auto: bf16 where the device computes it natively
-  threads: 0                 # torch threads; 0 = 1 when env workers run in processes, else torch's default
+  threads: 0                 # torch threads; 0 = the cores (shared among ranks) less one per env worker process, at least 1
   compile: false             # torch.compile the RSSM steps and every network (slow first step; see docs/benchmarks.md)
   batch_size: 16             # per process: a run on N processes (torchrun) samples N x batch_size per update
   dist:                      # runs on several processes started by torchrun (docs/distributed.md)

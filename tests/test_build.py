@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from director import config as cfg
+from director.distributed import World
 from director.envs import EnvError
 from director.run import build
 from director.run.build import env_options, make_driver, resolve_device, settings
@@ -45,16 +46,28 @@ def test_auto_runs_pinpad_in_this_process_and_other_suites_in_workers(task, para
     assert build.env_processes(config(task=task, **{"env.parallel": parallel})) is processes
 
 
-def test_threads_0_take_one_thread_beside_env_workers_and_torchs_default_without_them():
+def test_threads_0_share_the_cores_among_ranks_and_leave_one_to_each_env_worker():
+    in_process = config(**{"env.parallel": "auto"})
+    workers = config(task="gym:CartPole-v1", **{"env.amount": 2, "env.parallel": "auto"})
+    one, two_ranks = World(), World(rank=1, size=2, local_rank=1, local_size=2)
+    assert build.default_threads(in_process, one, cores=16) == 16
+    assert build.default_threads(workers, one, cores=16) == 14
+    assert build.default_threads(workers, two_ranks, cores=16) == 6
+    assert build.default_threads(in_process, two_ranks, cores=16) == 8
+    assert build.default_threads(workers, one, cores=2) == 1  # never fewer than one
+
+
+def test_setup_torch_sets_the_threads_unless_omp_num_threads_chose_them(monkeypatch):
     default = torch.get_num_threads()
     try:
-        torch.set_num_threads(3)
-        build.setup_torch(config(threads=0, **{"env.parallel": "auto"}))  # Pin Pad in this process: left as it is
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+        build.setup_torch(config(threads=0, task="gym:CartPole-v1", **{"env.amount": 2, "env.parallel": "auto"}))
+        assert torch.get_num_threads() == max(1, build.TORCH_THREADS - 2)
+        build.setup_torch(config(threads=3))
         assert torch.get_num_threads() == 3
-        build.setup_torch(config(threads=0, task="gym:CartPole-v1", **{"env.parallel": "auto"}))
-        assert torch.get_num_threads() == 1
-        build.setup_torch(config(threads=2, task="gym:CartPole-v1", **{"env.parallel": "auto"}))
-        assert torch.get_num_threads() == 2
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        build.setup_torch(config(threads=0))
+        assert torch.get_num_threads() == 3  # torch's own setting, which follows OMP_NUM_THREADS, stays
     finally:
         torch.set_num_threads(default)
 

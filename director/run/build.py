@@ -77,20 +77,29 @@ def how_it_computes(config, device: torch.device, agent) -> str:
     return text
 
 
+TORCH_THREADS = torch.get_num_threads()  # torch's own default: the physical cores, or OMP_NUM_THREADS
+
+
+def default_threads(config, where: distributed.World, cores: int = TORCH_THREADS) -> int:
+    """The torch threads of `threads: 0`: this machine's `cores` shared among its ranks, less one for each env
+    worker process, at least one. Two threads that share a core with a busy process wait for each other
+    (docs/benchmarks.md, Threads), so the env workers keep cores of their own."""
+    share = cores // where.local_size
+    if env_processes(config):
+        share -= config.env.amount
+    return max(1, share)
+
+
 def setup_torch(config, where: distributed.World | None = None) -> torch.device:
     """Seeds torch, sets its threads and the allocator (hardware.keep_freed_memory), resolves `config.device`.
 
-    `threads` 0: one thread when env workers run in processes (two threads that share a core with a busy
-    process wait for each other, docs/benchmarks.md), else torch's default (the cores). On rank
-    `where.rank` of several: the rank's seed, the local rank's GPU, and without `threads` or
-    OMP_NUM_THREADS an equal share of the machine's cores.
+    `threads` 0 gives `default_threads`, unless OMP_NUM_THREADS is set (torchrun sets it to 1 for several
+    ranks), which torch follows. On rank `where.rank` of several: the rank's seed and the local rank's GPU.
     """
     where = where or distributed.World()
     torch.manual_seed(distributed.rank_seed(config.seed, where.rank))
     keep_freed_memory()
-    threads = config.threads or (1 if env_processes(config) else 0)
-    if not threads and where.size > 1 and "OMP_NUM_THREADS" not in os.environ:
-        threads = max(1, (os.cpu_count() or 1) // where.local_size)
+    threads = config.threads or (0 if "OMP_NUM_THREADS" in os.environ else default_threads(config, where))
     if threads:
         torch.set_num_threads(threads)
     return distributed.rank_device(resolve_device(config.device), where)
