@@ -83,7 +83,7 @@ def test_the_run_says_its_device_threads_envs_and_precision():
         agent = build.make_agent(run, driver.obs_space, driver.act_space, torch.device("cpu"))
     threads = torch.get_num_threads()
     said = build.how_it_computes(run, torch.device("cpu"), agent)
-    assert said == f"cpu, {threads} torch thread(s), envs in this process, precision float32 (set in the config)"
+    assert said == f"cpu, {threads} torch thread(s), envs in this process; precision float32: set in the config"
     gym_run = config(task="gym:CartPole-v1", **{"env.parallel": "auto"})
     assert build.how_it_computes(gym_run, torch.device("cpu"), object()) == \
         f"cpu, {threads} torch thread(s), envs in worker processes"

@@ -73,7 +73,7 @@ def how_it_computes(config, device: torch.device, agent) -> str:
     envs = "in worker processes" if env_processes(config) else "in this process"
     text = f"{device}, {torch.get_num_threads()} torch thread(s), envs {envs}"
     if hasattr(agent, "precision"):  # the random agent computes nothing
-        text += f", precision {'float32' if agent.precision == '32' else 'bf16'} ({agent.precision_reason})"
+        text += f"; precision {'float32' if agent.precision == '32' else 'bf16'}: {agent.precision_reason}"
     return text
 
 
