@@ -348,11 +348,12 @@ def test_the_results_script_reads_the_sequence_prefixes_and_rewards_from_the_fra
     rewarded = 0
     for seed in range(4):  # random episodes of 2,000 steps (about one reward each)
         obs, _ = env.reset(seed=seed)
-        frames, reward, histories, rewards = [obs["image"]], 0.0, [[]], [0.0]
+        frames, reward, histories, rewards, players = [obs["image"]], 0.0, [[]], [0.0], [env.player]
         for _ in range(2000):
             obs, r, *_ = env.step(int(rng.integers(5)))
             frames.append(obs["image"])
             histories.append(list(env.history))
+            players.append(env.player)
             rewards.append(r)
             reward += r
         labels = visits.pad_under_player(np.stack(frames), LAYOUTS["three"])
@@ -361,6 +362,8 @@ def test_the_results_script_reads_the_sequence_prefixes_and_rewards_from_the_fra
         # The status bar holds the env's history at every frame, and the progress read from it is 3
         # (the whole sequence) at the rewarded steps.
         assert visits.history_in_status_bar(np.stack(frames), 3) == histories, seed
+        x, y = visits.player_xy(np.stack(frames))  # the player's cell at every frame, from the pixels alone
+        assert list(zip(x.tolist(), y.tolist())) == [tuple(p) for p in players], seed
         progress = visits.sequence_progress(np.stack(frames), 3)
         rewards = np.array(rewards)
         assert (progress[rewards > 0] == 3).all() and ((progress == 2).sum() > 0), seed
@@ -576,3 +579,12 @@ def test_the_prior_script_tells_the_countdown_floor_and_whether_the_prior_draws_
             assert on_drawn == 10.0 and np.isnan(on_others)
         else:
             assert np.isnan(on_drawn) and on_others == 0.0
+
+
+def test_the_results_script_says_where_the_player_stayed_and_how_often_it_took_each_action():
+    visits = _results_script("pinpad_visits")
+    episode = _rewarded_episode()  # 31 steps: the first with no action (read as no-op), 13 more no-ops,
+    said = visits.where_and_how(episode["image"], episode["action"])  # 5 down, 5 up, 7 right
+    assert said.endswith("actions no-op 45%, down 16%, up 16%, right 23%, left 0%"), said
+    x, y = visits.player_xy(episode["image"][:2])
+    assert (x.tolist(), y.tolist()) == ([4, 4], [4, 4])  # the start, and after the no-op

@@ -8,7 +8,8 @@ they finished (file names start with a timestamp) and numbered from 1, as in doc
 Prints, per episode: its length (a shorter one was
 ended by a stop of the run, docs/troubleshooting.md), the pads visited, the steps spent
 on each, how often the player entered each prefix of the target sequence (1 → 2, 1 → 2 → 3, ...; the last one
-is a reward), and the reward.
+is a reward), and the reward; then where the player stayed (its most frequent cell, the shares of steps in the
+left half x < 8 and the top half y < 7) and the share of each action.
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import pathlib
 
 import numpy as np
 
-from director.envs.pinpad import CELL, LAYOUTS, PAD_COLORS, STATUS_Y
+from director.envs.pinpad import CELL, HEIGHT, LAYOUTS, MOVES, PAD_COLORS, STATUS_Y, WIDTH
+
+ACTIONS = ("no-op", "down", "up", "right", "left")  # the order of pinpad.MOVES
 
 
 def pad_under_player(images: np.ndarray, pads) -> np.ndarray:
@@ -32,6 +35,27 @@ def pad_under_player(images: np.ndarray, pads) -> np.ndarray:
         lit = (probe == PAD_COLORS[label]).all(-1).any(-1)
         labels[lit] = label
     return labels
+
+
+def player_xy(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The player's cell (x [T], y [T]) in each frame: the darkest cell of the world, as the player is the one
+    black cell (the status bar below the world left out)."""
+    world = images[:, :HEIGHT * CELL].astype(np.int32)
+    brightness = world.reshape(len(images), HEIGHT, CELL, WIDTH, CELL, 3).sum(axis=(2, 4, 5))
+    cell = brightness.reshape(len(images), -1).argmin(axis=1)
+    return cell % WIDTH, cell // WIDTH
+
+
+def where_and_how(images: np.ndarray, actions: np.ndarray) -> str:
+    """The player's most frequent cell with its share of the steps, the shares in the left and top halves,
+    and each action's share (actions one-hot [T, 5])."""
+    x, y = player_xy(images)
+    cells, counts = np.unique(y * WIDTH + x, return_counts=True)
+    top = cells[counts.argmax()]
+    shares = np.bincount(actions.argmax(-1), minlength=len(MOVES)) / len(actions)
+    moves = ", ".join(f"{name} {share:.0%}" for name, share in zip(ACTIONS, shares))
+    return (f"most often at x = {top % WIDTH}, y = {top // WIDTH} ({counts.max() / len(x):.0%}), "
+            f"x < 8 {np.mean(x < 8):.0%}, y < 7 {np.mean(y < 7):.0%}; actions {moves}")
 
 
 def history_in_status_bar(images: np.ndarray, num_pads: int) -> list[list[int]]:
@@ -97,6 +121,7 @@ def main(argv=None) -> None:
         for number, path in enumerate(sorted((logdir / "replay").glob("*.npz")), start=1):
             with np.load(path) as episode:
                 labels = pad_under_player(episode["image"], pads)
+                where = where_and_how(episode["image"], episode["action"])
                 reward = float(episode["reward"].sum())
                 length = len(episode["reward"])  # shorter than the env's episodes: ended by a stop of the run
             steps = {k: int((labels == k).sum()) for k in range(1, len(pads) + 1)}
@@ -105,7 +130,7 @@ def main(argv=None) -> None:
             prefixes = prefix_counts(entered_pads(labels), len(pads))
             shown = ", ".join(f"1-{k + 2}: {c}" for k, c in enumerate(prefixes))
             print(f"episode {number:3d} ({length} steps): pads {visited or '-'} steps on pads {steps} "
-                  f"prefixes {shown} reward {reward:g}")
+                  f"prefixes {shown} reward {reward:g}\n    {where}")
         counts = np.array(visited_counts)
         print(f"episodes {len(counts)}; distinct pads per episode: mean {counts.mean():.2f}, "
               f"last 10 mean {counts[-10:].mean():.2f}")
