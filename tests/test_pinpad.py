@@ -491,7 +491,7 @@ def test_the_prior_script_finds_the_player_in_env_frames_and_in_decoded_ones(mon
     env = fresh()
     for x, y in ((0, 0), (15, 13), (4, 4), (9, 2)):  # corners, a pad cell, a floor cell (walls included)
         env.player = (x, y)
-        assert prior_script.player_cells(env.render()[None]) == [y * 16 + x]
+        assert _results_script("pinpad_visits").player_cells(env.render()[None]) == [y * 16 + x]
     steps = np.arange(len(episode["reward"]))
     frames = torch.tensor(episode["image"] / 255.0)
     rssm = types.SimpleNamespace(img_step=lambda before, action: {"deter": before["deter"]})
@@ -501,7 +501,7 @@ def test_the_prior_script_finds_the_player_in_env_frames_and_in_decoded_ones(mon
     monkeypatch.setattr(prior_script, "episode_batch", lambda agent, episode: {
         "action": torch.tensor(episode["action"])[None]})
     found = prior_script.player_found(types.SimpleNamespace(wm=wm), [episode], stride=1)
-    cells = prior_script.player_cells(episode["image"])
+    cells = _results_script("pinpad_visits").player_cells(episode["image"])
     moved = cells[1:] != cells[:-1]
     assert 0 < moved.mean() < 1
     assert found["player drawn in its cell: posterior"] == 1.0

@@ -50,12 +50,12 @@ from director.replay import Replay
 
 try:  # the same folder's scripts
     from pinpad_probe import episode_batch, imagined_reward, one_step_prior, posterior
-    from pinpad_visits import history_in_status_bar
+    from pinpad_visits import history_in_status_bar, player_cells
 except ImportError:  # run from elsewhere
     import sys
     sys.path.insert(0, str(pathlib.Path(__file__).parent))
     from pinpad_probe import episode_batch, imagined_reward, one_step_prior, posterior
-    from pinpad_visits import history_in_status_bar
+    from pinpad_visits import history_in_status_bar, player_cells
 
 TRAIN_METRICS = ("kl", "wmkl_scale_mean", "image_loss_mean", "reward_loss_mean", "model_loss_mean",
                  "prior_ent", "post_ent")
@@ -108,12 +108,6 @@ def world_cells(pixels: np.ndarray) -> np.ndarray:
     cells = pixels[:, :HEIGHT * CELL].reshape(len(pixels), HEIGHT, CELL, WIDTH, CELL, *pixels.shape[3:])
     cells = np.moveaxis(cells, 3, 2)  # [N, y, x, CELL, CELL, ...]
     return cells.reshape(len(pixels), HEIGHT * WIDTH, CELL * CELL, *pixels.shape[3:])
-
-
-def player_cells(images: np.ndarray) -> np.ndarray:
-    """[N] flat index (y · 16 + x) of the darkest world cell of each image [N, 64, 64, 3]: in an env frame the
-    player's cell, the only black one; in a decoded frame where the model draws the player."""
-    return world_cells(images.astype(np.float32)).mean(axis=(2, 3)).argmin(axis=1)
 
 
 def player_cell_error(decoded: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -37,12 +37,18 @@ def pad_under_player(images: np.ndarray, pads) -> np.ndarray:
     return labels
 
 
-def player_xy(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The player's cell (x [T], y [T]) in each frame: the darkest cell of the world, as the player is the one
-    black cell (the status bar below the world left out)."""
-    world = images[:, :HEIGHT * CELL].astype(np.int32)
+def player_cells(images: np.ndarray) -> np.ndarray:
+    """[N] flat index (y · WIDTH + x) of the darkest world cell of each image [N, 64, 64, 3] (the status bar
+    below the world left out): in an env frame (uint8) the player's cell, the only black one; in a decoded
+    frame (floats in [0, 1]) where the model draws the player."""
+    world = images[:, :HEIGHT * CELL].astype(np.float32)
     brightness = world.reshape(len(images), HEIGHT, CELL, WIDTH, CELL, 3).sum(axis=(2, 4, 5))
-    cell = brightness.reshape(len(images), -1).argmin(axis=1)
+    return brightness.reshape(len(images), -1).argmin(axis=1)
+
+
+def player_xy(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The player's cell (x [T], y [T]) in each frame."""
+    cell = player_cells(images)
     return cell % WIDTH, cell // WIDTH
 
 
