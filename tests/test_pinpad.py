@@ -336,6 +336,17 @@ def _results_script(name):
     return module
 
 
+def test_the_results_script_scores_only_the_last_full_length_episodes():
+    visits = _results_script("pinpad_visits")
+    lengths = [2001, 2001, 300, 2001, 2001, 90]  # the short ones were cut by stops of the run
+    rewards = [40.0, 10.0, 0.0, 20.0, 30.0, 0.0]
+    mean, spread, count = visits.last_full_episodes(lengths, rewards, n=3)
+    assert count == 3 and mean == 20.0  # episodes 2, 4 and 5: 10, 20, 30
+    assert spread == pytest.approx(10.0 / np.sqrt(3))  # sample std 10 over sqrt(3)
+    assert visits.last_full_episodes(lengths, rewards, n=20)[:2] == (25.0, pytest.approx(np.std(
+        [40, 10, 20, 30], ddof=1) / 2))
+
+
 def test_the_results_script_reads_the_sequence_prefixes_and_rewards_from_the_frames():
     # docs/results/pinpad_visits.py reads which pad the player is on from the frames alone; the full
     # sequence 1 -> 2 -> 3 it counts there must be the env's own rewards, over a random episode.

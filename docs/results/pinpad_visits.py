@@ -9,7 +9,8 @@ Prints, per episode: its length (a shorter one was
 ended by a stop of the run, docs/troubleshooting.md), the pads visited, the steps spent
 on each, how often the player entered each prefix of the target sequence (1 → 2, 1 → 2 → 3, ...; the last one
 is a reward), and the reward; then where the player stayed (its most frequent cell, the shares of steps in the
-left half x < 8 and the top half y < 7) and the share of each action.
+left half x < 8 and the top half y < 7) and the share of each action. Last, the mean score of the last 20
+full-length episodes, with its standard error.
 """
 
 from __future__ import annotations
@@ -115,6 +116,14 @@ def prefix_counts(entered: list[int], n: int) -> list[int]:
     return counts
 
 
+def last_full_episodes(lengths: list[int], rewards: list[float], n: int = 20) -> tuple[float, float, int]:
+    """Mean and standard error of the score over the last n episodes of full length (the longest; a shorter
+    one was cut by a stop of the run), and how many there were (fewer than n in a short run)."""
+    full = [r for length, r in zip(lengths, rewards) if length == max(lengths)][-n:]
+    spread = np.std(full, ddof=1) / np.sqrt(len(full)) if len(full) > 1 else float("nan")
+    return float(np.mean(full)), float(spread), len(full)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("logdirs", nargs="+", type=pathlib.Path)
@@ -123,7 +132,7 @@ def main(argv=None) -> None:
     pads = LAYOUTS[args.task.removeprefix("pinpad_")]
     for logdir in args.logdirs:
         print(f"== {logdir}")
-        visited_counts = []
+        visited_counts, lengths, rewards = [], [], []
         for number, path in enumerate(sorted((logdir / "replay").glob("*.npz")), start=1):
             with np.load(path) as episode:
                 labels = pad_under_player(episode["image"], pads)
@@ -133,6 +142,8 @@ def main(argv=None) -> None:
             steps = {k: int((labels == k).sum()) for k in range(1, len(pads) + 1)}
             visited = sorted(k for k, n in steps.items() if n)
             visited_counts.append(len(visited))
+            lengths.append(length)
+            rewards.append(reward)
             prefixes = prefix_counts(entered_pads(labels), len(pads))
             shown = ", ".join(f"1-{k + 2}: {c}" for k, c in enumerate(prefixes))
             print(f"episode {number:3d} ({length} steps): pads {visited or '-'} steps on pads {steps} "
@@ -140,6 +151,8 @@ def main(argv=None) -> None:
         counts = np.array(visited_counts)
         print(f"episodes {len(counts)}; distinct pads per episode: mean {counts.mean():.2f}, "
               f"last 10 mean {counts[-10:].mean():.2f}")
+        mean, spread, count = last_full_episodes(lengths, rewards)
+        print(f"score over the last {count} full-length episodes: {mean:.1f} ± {spread:.1f} (mean ± s.e.)")
 
 
 if __name__ == "__main__":
