@@ -125,6 +125,7 @@ def one_step_prior(agent, post: dict[str, torch.Tensor], action: torch.Tensor, t
     return agent.wm.rssm.img_step(before, action[t:t + 1].expand(samples, -1))
 
 
+@torch.no_grad()
 def imagined_reward(agent, episodes: list[dict[str, np.ndarray]], samples: int = 256,
                     depths: tuple[int, ...] = (1, 4, 16)) -> dict[str, float]:
     """The reward head where the env gave +10, on the posterior and on prior states imagined towards it."""
