@@ -29,6 +29,15 @@ def test_a_user_config_file_merges_like_a_preset_before_the_overrides(tmp_path):
         cli.resolve_run(["--config", str(path), "--logdir", str(tmp_path / "other")])
 
 
+def test_a_config_mapping_from_python_merges_like_a_config_file(tmp_path):
+    # director.train(config={...}) hands the mapping over as resolve_run's file list does.
+    config, _ = resolve.resolve_run(["debug"], {"seed": 5, "logdir": str(tmp_path / "run")},
+                                    [{"rssm": {"deter": 96}, ".*\\.units": 48, "seed": 4}])
+    assert config.rssm.deter == 96 and config.actor.units == 48 and config.seed == 5
+    with pytest.raises(cfg.ConfigError, match=r"the config mapping: unknown config key 'rssm.detr'"):
+        resolve.resolve_run([], {"logdir": str(tmp_path / "other")}, [{"rssm": {"detr": 96}}])
+
+
 def test_default_logdir_names_are_safe_for_file_systems(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     config, logdir = cli.resolve_run(["--configs", "debug", "--task", "gym:ALE/Pong-v5"])

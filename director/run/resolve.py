@@ -36,13 +36,16 @@ def default_logdir(config: cfg.Config) -> pathlib.Path:
     return pathlib.Path("logdir") / safe_name(f"{config.agent}_{config.task}")
 
 
-def config_files(paths: Iterable[str | pathlib.Path]) -> list[tuple[str, dict]]:
-    """(source name, mapping) of each user config file, read like a preset block."""
-    return [(f"config file {path}", cfg.load_yaml(path)) for path in paths]
+def config_files(sources: Iterable[str | pathlib.Path | Mapping[str, Any]]) -> list[tuple[str, dict]]:
+    """(source name, mapping) of each user config, applied like a preset block: a YAML file, or a mapping
+    given from Python (`director.train(config={...})`)."""
+    return [("the config mapping", dict(source)) if isinstance(source, Mapping)
+            else (f"config file {source}", cfg.load_yaml(source)) for source in sources]
 
 
 def resolve_run(names: Iterable[str] = (), overrides: Mapping[str, Any] | None = None,
-                files: Iterable[str | pathlib.Path] = (), quiet: bool = False) -> tuple[cfg.Config, pathlib.Path]:
+                files: Iterable[str | pathlib.Path | Mapping[str, Any]] = (),
+                quiet: bool = False) -> tuple[cfg.Config, pathlib.Path]:
     """The config of a run and its logdir; an existing logdir's saved config wins.
 
     On an existing logdir the saved config is the base; presets, config files and overrides
