@@ -107,9 +107,7 @@ def cmd_envs(argv: list[str]) -> int:
         if not tasks:
             continue
         missing = suite.missing()
-        status = "installed" if not missing else (
-            f"not installed: pip install 'director-rl[{suite.extra}]'"
-            + (f" (system packages: {suite.system})" if suite.system else ""))
+        status = "installed" if not missing else f"not installed: {suite.install_hint()}"
         print(f"{suite.name} ({status})")
         for task in tasks:
             if missing or args.no_spaces:

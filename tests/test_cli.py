@@ -16,8 +16,17 @@ def test_envs_names_the_missing_extra(capsys, monkeypatch):
     monkeypatch.setattr(type(SUITES["crafter"]), "missing", lambda self: ["crafter"])
     assert cli.main(["envs", "crafter"]) == 0
     out = capsys.readouterr().out
-    assert "not installed: pip install 'director-rl[crafter]'" in out
+    assert "not installed: `pip install 'director-rl[crafter]'`" in out
     assert "crafter_reward" in out and "obs:" not in out
+
+
+def test_envs_says_when_deepmind_lab_is_missing_and_how_to_build_it(capsys, monkeypatch):
+    import sys
+    monkeypatch.setitem(sys.modules, "deepmind_lab", None)  # as if it were not installed
+    assert cli.main(["envs", "dmlab", "--no-spaces"]) == 0
+    out = capsys.readouterr().out
+    assert "dmlab (not installed: DeepMind Lab has no pip package" in out and "bazel" in out
+    assert "director-rl[None]" not in out
 
 
 def test_unknown_command_and_bad_config_fail_cleanly(capsys):

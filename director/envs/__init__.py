@@ -43,6 +43,13 @@ class Suite:
     def missing(self) -> list[str]:
         return [m for m in self.modules if importlib.util.find_spec(m) is None]
 
+    def install_hint(self) -> str:
+        """How to install what `missing()` names: the pip extra and any system packages."""
+        if self.extra is None:
+            return self.system
+        hint = f"`pip install 'director-rl[{self.extra}]'`"
+        return hint + (f" and the system packages: {self.system}" if self.system else "")
+
 
 SUITES: dict[str, Suite] = {}
 
@@ -83,10 +90,7 @@ def make_env(name: str, **options: Any) -> gym.Env:
         raise EnvError(f"task '{name}' takes no env option {', '.join(unknown)}; it takes: {', '.join(takes)}")
     missing = suite.missing()
     if missing:
-        hint = f" and the system packages: {suite.system}" if suite.system else ""
-        raise EnvError(
-            f"task '{name}' needs {', '.join(missing)}: install the '{suite.extra}' extra "
-            f"with `pip install 'director-rl[{suite.extra}]'`{hint}")
+        raise EnvError(f"task '{name}' needs {', '.join(missing)}: {suite.install_hint()}")
     env = _factory(suite)(name, **{k: v for k, v in options.items() if k not in REGISTRY_OPTIONS})
     length = options.get("length", 0)
     if length:
@@ -152,12 +156,14 @@ register(Suite(
     system="`apt-get install -y libosmesa6 libosmesa6-dev libegl1 libgl1 libglfw3 libegl-dev` (headless GL)",
 ))
 
-# deepmind_lab has no pip package: `make` itself fails with build instructions when it is absent.
+# deepmind_lab has no pip package: the hint is how to build it.
 register(Suite(
     name="dmlab",
     pattern=r"dmlab_\w+",
     factory="director.envs.dmlab:make",
     tasks=importlib.import_module("director.envs.dmlab").TASKS,
+    modules=("deepmind_lab",),
+    system=importlib.import_module("director.envs.dmlab").INSTALL_HINT,
 ))
 
 register(Suite(
