@@ -117,7 +117,7 @@ keys:
   train.log_keys_max: 'regex of `log_*` env values logged as their maximum per episode'
 
   # --- logger
-  logger.outputs: 'where metrics go: any of terminal, jsonl, tensorboard, csv, wandb'
+  logger.outputs: 'where metrics go: any of terminal, jsonl, tensorboard, csv, wandb (metrics.jsonl is written in any case)'
   logger.progress: 'a live progress bar on the terminal while training (only when stderr is a terminal)'
   logger.wandb_project: 'Weights & Biases project of the wandb output'
 

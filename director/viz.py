@@ -321,7 +321,8 @@ between runs of the same task.
     parser.add_argument("--logdir", nargs="+", required=True, type=pathlib.Path, help="one or more runs")
     parser.add_argument("--metric", default="episode/score", help="metric to plot (default episode/score)")
     parser.add_argument("--out", type=pathlib.Path, default=None,
-                        help="curve file; written as .png and .svg (default <first logdir>/viz/<metric>.png)")
+                        help="curve file; written as .png and .svg (default <first logdir>/viz/<metric>.png, "
+                             "with / and other non-word characters as _, e.g. episode_score.png)")
     parser.add_argument("--bins", type=int, default=50, help="step bins for the mean over seeds (default 50)")
     parser.add_argument("--normalize", nargs="+", default=[], metavar="TASK=LOW:HIGH|FILE",
                         help="plot (value - LOW) / (HIGH - LOW) per task, and aggregate tasks; FILE: YAML "

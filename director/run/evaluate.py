@@ -156,7 +156,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--checkpoint", type=pathlib.Path, default=None,
                         help="checkpoint file (default: the newest in LOGDIR/checkpoints)")
     parser.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
-    parser.add_argument("--video", action="store_true", help="write one MP4 per episode to LOGDIR/eval/")
+    parser.add_argument("--video", action="store_true",
+                        help="write one MP4 per episode to the --out folder (default LOGDIR/eval/)")
     parser.add_argument("--task", default=None, help="evaluate on another task with the same spaces")
     parser.add_argument("--greedy-manager", action="store_true",
                         help="Director: the manager takes its mode goal (config greedy_manager: true)")
