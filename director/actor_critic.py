@@ -37,7 +37,7 @@ class VFunction(nn.Module):
     """A state-value critic for one reward, with a slow target network (eq. 11, algorithm.md §7.1).
 
     The slow-target counter is a Python int (kept in the module's extra state), so deciding
-    whether to copy needs no device sync.
+    whether a copy is due needs no device sync (a due copy checks the weights are finite: one sync).
     """
 
     def __init__(self, name: str, in_dim: int, inputs: list[str], config):
@@ -88,7 +88,8 @@ class VFunction(nn.Module):
         """Regress symlog(sg(R_t)) weighted by sg(weight_t); then maybe copy to the target.
 
         Returns the metrics and the (return, baseline) it regressed on, or None for the latter
-        when the slow net was just replaced (they are then stale for the actor). `inputs` as for
+        when the net that scores was just changed (they are then stale for the actor): the slow net
+        at a copy, or, without slow targets, the online net at every step. `inputs` as for
         `return_and_baseline`.
         """
         traj = {k: v.detach() for k, v in traj.items()}
@@ -104,7 +105,7 @@ class VFunction(nn.Module):
             "imag_critic_mean": dist.mean.detach().mean(), "imag_critic_std": dist.mean.detach().std(),
             "imag_return_mean": ret.mean(), "imag_return_std": ret.std(),
         })
-        return metrics, None if copied else (ret, base)
+        return metrics, None if (copied or not self.use_slow) else (ret, base)
 
     @torch.no_grad()
     def _update_slow(self) -> bool:
@@ -165,7 +166,7 @@ class ImagActorCritic(nn.Module):
         self.opt = Optimizer("actor", self.actor, o.lr, o.eps, o.clip, o.wd, o.wd_pattern)
 
     def policy(self, state: dict[str, torch.Tensor]):
-        """The action distribution at `state` (inputs are stop-gradiented, algorithm.md §4)."""
+        """The action distribution at `state` (inputs are stop-gradiented, algorithm.md §3 and §7.2)."""
         return self.actor(nets.concat_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
 
     def update(self, traj: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -139,6 +139,9 @@ def test_slow_critic_copy_schedule():
     # Copies right after critic updates 1, 101 and 201 (hard copy, fraction 1.0); different in between.
     assert copies == stale == [1, 101, 201]
     assert critic.updates == 2  # counter reset at update 201, then +1 per update
+    # Without slow targets the online net scores and changes at every step: never reused by the actor.
+    fast = make_critic(make_config(slow_target=False))
+    assert all(fast.train_step(traj)[1] is None for _ in range(3))
 
 
 def test_slow_critic_counter_round_trips_and_loads_the_older_buffer():
