@@ -27,6 +27,7 @@ class RSSM(nn.Module):
         if initial not in ("learned2", "zeros"):
             raise ValueError(f"unknown rssm.initial '{initial}'; known: learned2, zeros")
         self.deter, self.stoch, self.classes, self.unimix = deter, stoch, classes, unimix
+        self.zero_initial = initial == "zeros"
         self.img_in = nets.Dense(stoch * classes + act_dim, units, act, norm)
         self.gru = nets.NormGRUCell(units, deter, norm=norm != "none")
         self.img_out = nets.Dense(deter, units, act, norm)
@@ -39,8 +40,14 @@ class RSSM(nn.Module):
     def feat_dim(self) -> int:
         return self.deter + self.stoch * self.classes
 
-    def _dist(self, logit: torch.Tensor) -> OneHotDist:
+    def dist(self, logit: torch.Tensor) -> OneHotDist:
+        """The latent distribution of logits [..., S, C] that the samples come from (with `unimix`):
+        the KL and the entropies are taken of it."""
         return OneHotDist(logit, self.unimix, event_dims=2)
+
+    def mixed_logit(self, logit: torch.Tensor) -> torch.Tensor:
+        """Logits of `dist(logit)` for the KL: log of the mixed probabilities, the logits themselves without unimix."""
+        return torch.log(unimix_probs(logit.float(), self.unimix)) if self.unimix > 0.0 else logit
 
     def _sample(self, logit: torch.Tensor, sample: bool = True) -> torch.Tensor:
         """Straight-through one-hot sample (or the mode) of logits [..., S, C] (algorithm.md §1.1).
@@ -60,11 +67,12 @@ class RSSM(nn.Module):
         return self._sample(self._logit(self.img_stats, self.img_out(deter)), sample=False)
 
     def initial_state(self, batch: int | tuple) -> State:
-        """learned2: deter = tanh(v), stoch = get_stoch(deter), logit = 0."""
+        """learned2: deter = tanh(v), stoch = get_stoch(deter), logit = 0; zeros: all three zero."""
         batch = (batch,) if isinstance(batch, int) else tuple(batch)
-        deter = torch.tanh(self.initial).expand(*batch, self.deter)
-        return {"deter": deter, "stoch": self.get_stoch(deter),
-                "logit": torch.zeros(*batch, self.stoch, self.classes, device=deter.device)}
+        deter = torch.tanh(self.initial).expand(*batch, self.deter)  # v stays 0 for zeros: deter 0
+        logit = torch.zeros(*batch, self.stoch, self.classes, device=deter.device)
+        stoch = logit.to(deter.dtype) if self.zero_initial else self.get_stoch(deter)
+        return {"deter": deter, "stoch": stoch, "logit": logit}
 
     def img_step(self, prev: State, action: torch.Tensor, sample: bool = True) -> State:
         """Prior step: (s_{t-1}, a_{t-1}) -> s_t."""

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from director import nets
-from director.dists import MSEDist, OneHotDist, kl_onehot
+from director.dists import MSEDist, kl_onehot
 from director.optim import AutoAdapt, Optimizer
 from director.rssm import RSSM, State
 from director.trajectory import cumulative_weight
@@ -218,9 +218,10 @@ class WorldModel(nn.Module):
         losses["cont"] = -cont_dist.log_prob(data["cont"])
         # KL balancing (algorithm.md §1.5): 0.8·KL(sg(post) || prior) + 0.2·KL(post || sg(prior)).
         b = self.kl_balance
-        kl_value = kl_onehot(post["logit"], prior["logit"])
-        kl_bal = b * kl_onehot(post["logit"].detach(), prior["logit"]) + \
-            (1 - b) * kl_onehot(post["logit"], prior["logit"].detach())
+        post_logit, prior_logit = self.rssm.mixed_logit(post["logit"]), self.rssm.mixed_logit(prior["logit"])
+        kl_value = kl_onehot(post_logit, prior_logit)
+        kl_bal = b * kl_onehot(post_logit.detach(), prior_logit) + \
+            (1 - b) * kl_onehot(post_logit, prior_logit.detach())
         kl_term, kl_metrics = self.kl_adapt(kl_bal, update=update_kl)
         losses["kl"] = kl_term
         model_loss = decoder_loss + sum(self._scale(k) * losses[k] for k in ("reward", "cont", "kl")).mean()
@@ -232,8 +233,8 @@ class WorldModel(nn.Module):
             metrics[f"{key}_loss_std"] = value.std()
         metrics["model_loss_mean"] = model_loss.detach()
         with torch.no_grad():
-            metrics["prior_ent"] = OneHotDist(prior["logit"], event_dims=2).entropy().mean()
-            metrics["post_ent"] = OneHotDist(post["logit"], event_dims=2).entropy().mean()
+            metrics["prior_ent"] = self.rssm.dist(prior["logit"]).entropy().mean()
+            metrics["post_ent"] = self.rssm.dist(post["logit"]).entropy().mean()
             metrics.update(balance_stats(reward_dist.mean, data["reward"], losses["reward"].detach(),
                                          0.1, "reward"))
             metrics.update(balance_stats(cont_dist.mean, data["cont"], losses["cont"].detach(), 0.5, "cont"))

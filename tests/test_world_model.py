@@ -271,6 +271,13 @@ def test_initial_state_and_get_stoch_is_the_prior_mode(wm):
             rssm.initial.zero_()
 
 
+def test_a_zeros_initial_state_is_zero_and_not_learned():
+    rssm = WorldModel(make_config(**{"rssm.initial": "zeros"}), image_space(), ACT).rssm
+    state = rssm.initial_state(3)
+    assert all(torch.equal(state[k], torch.zeros_like(state[k])) for k in ("deter", "stoch", "logit"))
+    assert state["stoch"].shape == (3, 8, 8) and not rssm.initial.requires_grad
+
+
 def test_obs_step_at_is_first_uses_initial_state_and_zero_action(wm):
     rssm = wm.rssm
     gen = torch.Generator().manual_seed(4)
@@ -367,6 +374,23 @@ def _patched_logits(model, monkeypatch, post_logit, prior_logit):
         return {**post, "logit": post_logit}, {**prior, "logit": prior_logit}
 
     monkeypatch.setattr(model.rssm, "observe", observe)
+
+
+def test_with_rssm_unimix_the_kl_and_entropies_are_those_of_the_mixed_latents(monkeypatch):
+    torch.manual_seed(0)
+    u = 0.1
+    model = WorldModel(make_config(**{"rssm.unimix": u}), image_space(), ACT)
+    b, t = 2, 3
+    data = preprocess(random_batch(b, t), torch.device("cpu"))
+    gen = torch.Generator().manual_seed(7)
+    post_logit, prior_logit = (2.0 * torch.randn(b, t, 8, 8, generator=gen) for _ in range(2))
+    _patched_logits(model, monkeypatch, post_logit, prior_logit)
+    _, _, metrics = model.loss(data, update_kl=False)
+    p = (1 - u) * torch.softmax(post_logit, -1) + u / 8  # the probabilities the RSSM samples from
+    q = (1 - u) * torch.softmax(prior_logit, -1) + u / 8
+    torch.testing.assert_close(metrics["kl"], (p * (p.log() - q.log())).sum((-2, -1)).mean())
+    torch.testing.assert_close(metrics["post_ent"], -(p * p.log()).sum((-2, -1)).mean())
+    torch.testing.assert_close(metrics["prior_ent"], -(q * q.log()).sum((-2, -1)).mean())
 
 
 def test_kl_balance_value_and_gradient_shares(monkeypatch):
