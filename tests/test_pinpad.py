@@ -498,11 +498,12 @@ def test_the_prior_script_finds_the_player_in_env_frames_and_in_decoded_ones(mon
 
     import torch
     prior_script = _results_script("pinpad_prior")
+    visits = _results_script("pinpad_visits")
     episode = _rewarded_episode()
     env = fresh()
     for x, y in ((0, 0), (15, 13), (4, 4), (9, 2)):  # corners, a pad cell, a floor cell (walls included)
         env.player = (x, y)
-        assert _results_script("pinpad_visits").player_cells(env.render()[None]) == [y * 16 + x]
+        assert visits.player_cells(env.render()[None]) == [y * 16 + x]
     steps = np.arange(len(episode["reward"]))
     frames = torch.tensor(episode["image"] / 255.0)
     rssm = types.SimpleNamespace(img_step=lambda before, action: {"deter": before["deter"]})
@@ -512,7 +513,7 @@ def test_the_prior_script_finds_the_player_in_env_frames_and_in_decoded_ones(mon
     monkeypatch.setattr(prior_script, "episode_batch", lambda agent, episode: {
         "action": torch.tensor(episode["action"])[None]})
     found = prior_script.player_found(types.SimpleNamespace(wm=wm), [episode], stride=1)
-    cells = _results_script("pinpad_visits").player_cells(episode["image"])
+    cells = visits.player_cells(episode["image"])
     moved = cells[1:] != cells[:-1]
     assert 0 < moved.mean() < 1
     assert found["player drawn in its cell: posterior"] == 1.0

@@ -119,7 +119,8 @@ def prefix_counts(entered: list[int], n: int) -> list[int]:
 def last_full_episodes(lengths: list[int], rewards: list[float], n: int = 20) -> tuple[float, float, int]:
     """Mean and standard error of the score over the last n episodes of full length (the longest; a shorter
     one was cut by a stop of the run), and how many there were (fewer than n in a short run)."""
-    full = [r for length, r in zip(lengths, rewards) if length == max(lengths)][-n:]
+    longest = max(lengths)
+    full = [r for length, r in zip(lengths, rewards) if length == longest][-n:]
     spread = np.std(full, ddof=1) / np.sqrt(len(full)) if len(full) > 1 else float("nan")
     return float(np.mean(full)), float(spread), len(full)
 
