@@ -533,6 +533,20 @@ def test_env_worker_that_crashes_or_hangs_is_restarted_and_counted(tmp_path, mod
     assert [t for t, transition in enumerate(seen[1]) if transition["is_first"]] == [0, 11]  # unaffected
 
 
+@pytest.mark.parametrize("number", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_env_workers_outlive_a_signal_to_the_process_group(number):
+    # The trainer catches the signal and saves; its workers must still answer until it closes them.
+    with Driver([functools.partial(FlakyEnv)] * 2, parallel=True, timeout=5.0) as driver:
+        driver.step(_first_action)
+        for env in driver.envs:
+            os.kill(env.process.pid, number)
+        time.sleep(0.5)
+        for _ in range(3):
+            driver.step(_first_action)
+        assert all(env.process.is_alive() for env in driver.envs)
+        assert driver.restarts == 0
+
+
 def _first_action(obs, state):
     return np.eye(2, dtype=np.float32)[np.zeros(len(obs["is_first"]), int)], state
 

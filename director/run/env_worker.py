@@ -58,8 +58,10 @@ class EnvRunner:
 
 
 def _worker(conn, make, seed):
-    # Ctrl-C reaches the whole process group; the parent decides when its workers stop.
+    # Ctrl-C, and a SIGTERM sent to the process group (a scheduler's or a service manager's stop), reach every
+    # worker as well; the parent saves first and then ends its workers itself (`close`, then SIGKILL).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         try:
             runner = EnvRunner(make, seed)
