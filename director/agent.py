@@ -54,7 +54,12 @@ class RandomAgent:
 
     def __init__(self, act_space: ActionSpace, seed: int = 0):
         self.act_space = act_space
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+
+    def reseed(self, *tag: int) -> None:
+        """Starts a new action stream from the seed and `tag`."""
+        self.rng = np.random.default_rng([self.seed, *tag])
 
     def policy(self, obs: dict[str, np.ndarray], state: Any = None, mode: str = "train", video: bool = False):
         n = len(obs["is_first"])

@@ -46,7 +46,7 @@ def test_a_stop_request_saves_only_once_training_began(capsys):
     with pytest.raises(Interrupted, match="stopped by SIGTERM at step 1,234; saved ckpt; the same command continues"):
         stop.raise_if_asked(1234, save=lambda: saved.append(1) or "ckpt")
     assert saved == [1]
-    with pytest.raises(Interrupted, match="while prefilling, before the first checkpoint; the same command starts"):
+    with pytest.raises(Interrupted, match="while prefilling, which no checkpoint holds; the same command prefills"):
         stop.raise_if_asked(7, save=None)
     assert "[train] stopped by SIGTERM" in capsys.readouterr().out
 

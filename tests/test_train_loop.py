@@ -1,9 +1,11 @@
 """The training loop (docs/algorithm.md §9.2): its phases, and a random-agent run that resumes."""
 
 import json
+import signal
 import types
 
 import numpy as np
+import pytest
 
 from director import cli
 from director import config as cfg
@@ -12,6 +14,7 @@ from director.checkpoint import CheckpointDir
 from director.logger import Logger
 from director.replay import Replay
 from director.run import build
+from director.run.control import Interrupted
 from director.run.episodes import EpisodeStats
 from director.run.train import Trainer
 
@@ -99,8 +102,9 @@ class RecordingAgent:
         self.opt.steps = state["steps"]
 
 
-def recording_trainer(tmp_path, **overrides):
-    """A Trainer of a RecordingAgent on Pin Pad with 2 envs and episodes of 20 steps (21 transitions)."""
+def recording_trainer(tmp_path, replay_dirs=False, **overrides):
+    """A Trainer of a RecordingAgent on Pin Pad with 2 envs and episodes of 20 steps (21 transitions); with
+    `replay_dirs` its replays keep their episodes in tmp_path/replay and tmp_path/eval_replay and load them."""
     config = cfg.build(["pinpad", "debug"], {
         "task": "pinpad_three", "device": "cpu", "env.length": 20, "batch_size": 2, "train.steps": 80,
         "train.train_fill": 30, "train.eval_fill": 20, "train.train_every": 10, "train.log_every": 25,
@@ -108,7 +112,10 @@ def recording_trainer(tmp_path, **overrides):
     driver = build.make_driver(config)
     agent = RecordingAgent(driver.act_space)
     logger = Logger(tmp_path, terminal=False, tensorboard=False)
-    replay, eval_replay = Replay(None, 1000, 12), Replay(None, 1000, 12, seed=1)
+    replay, eval_replay = (Replay(tmp_path / name if replay_dirs else None, 1000, 12, seed=seed)
+                           for seed, name in enumerate(["replay", "eval_replay"]))
+    if replay_dirs:
+        replay.load(), eval_replay.load()
     trainer = Trainer(agent, RandomAgent(driver.act_space, 0), replay, driver, logger,
                       CheckpointDir(tmp_path / "checkpoints"), build.settings(config), EpisodeStats("^$", "^$", "^$"),
                       eval_replay=eval_replay)
@@ -141,6 +148,47 @@ def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_
     assert "report/value" in logged[2] and "eval/value" in logged[2] and "report/value" not in logged[1]
     assert [r["train/updates"] for r in logged] == [0, 0, 3, 6, 6]
     assert trainer.step == 80 and trainer.logged_step == 80
+
+
+def _episode_frames(directory):
+    return [np.load(path)["image"].tobytes() for path in sorted(directory.glob("*.npz"))]
+
+
+def test_a_run_stopped_while_prefilling_writes_other_episodes_when_started_again(tmp_path):
+    # No checkpoint holds a prefill, so the same command prefills again, from the same seeds; the episodes it
+    # writes must still differ from the eval replay's and from the first start's (2 envs x 21 transitions).
+    first, _ = recording_trainer(tmp_path, replay_dirs=True, **{"train.train_fill": 90})
+
+    def stop(transition, worker):
+        if first.phase.name == "prefill" and first.step >= 50:
+            first.lockstep.signals.signal = signal.SIGINT
+    first.driver.on_step(stop)
+    with pytest.raises(Interrupted, match="while prefilling"):
+        first.run()
+    first.driver.close()
+    assert len(_episode_frames(tmp_path / "replay")) == 2 and len(_episode_frames(tmp_path / "eval_replay")) == 2
+    again, agent = recording_trainer(tmp_path, replay_dirs=True, **{"train.train_fill": 90})
+    again.run()
+    again.driver.close()
+    train, evals = _episode_frames(tmp_path / "replay"), _episode_frames(tmp_path / "eval_replay")
+    assert len(evals) == 2 and len(train) >= 6
+    assert not set(train) & set(evals)
+    assert len(set(train)) == len(train)
+
+
+def test_more_steps_after_a_run_that_ended_while_prefilling_finish_the_prefill_first(tmp_path):
+    # 2 envs x 21 transitions: both envs ended an episode at step 42, but `--steps 44` ends the run before the
+    # prefill's 60 steps; a longer run on the same logdir prefills to 60 before the agent acts or trains.
+    short, agent = recording_trainer(tmp_path, replay_dirs=True, **{"train.steps": 44, "train.train_fill": 60})
+    short.run()
+    short.driver.close()
+    assert short.step == 44 and short.replay.episodes == 2 and agent.calls == []
+    longer, agent = recording_trainer(tmp_path, replay_dirs=True, **{"train.steps": 100, "train.train_fill": 60})
+    longer.run()
+    longer.driver.close()
+    policy = [c[1] for c in agent.calls if c[0] == "policy"]
+    updates = [c[1] for c in agent.calls if c[0] == "update"]
+    assert policy[0] == 60 and updates[:3] == [60, 60, 61]  # pretrain's 2 updates, then the first train update
 
 
 def test_the_first_goal_video_holds_a_whole_episode_of_the_agent(tmp_path):

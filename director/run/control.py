@@ -154,8 +154,8 @@ class StopSignals:
         if save is not None:
             message = f"stopped by {name} at step {step:,}; saved {save()}; the same command continues"
         else:  # a checkpoint now would make the resumed run skip the rest of the prefill
-            message = (f"stopped by {name} at step {step:,} while prefilling, before the first "
-                       f"checkpoint; the same command starts again")
+            message = (f"stopped by {name} at step {step:,} while prefilling, which no checkpoint "
+                       f"holds; the same command prefills again")
         say(f"[train] {message}")  # also when stdout is a closed pipe: the checkpoint is saved
         raise Interrupted(message)
 

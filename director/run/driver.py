@@ -142,8 +142,12 @@ class Driver:
         self.nonfinite = int(state.get("nonfinite", 0))  # absent in checkpoints of earlier versions
         self.state = state["policy_state"] if int(state["envs"]) == len(self.envs) else None
         self._obs = None
-        self._reseed = {i: int(np.random.SeedSequence([self.seed, i, self.restarts, self.steps])
-                               .generate_state(1)[0]) for i in range(len(self.envs))}
+        self.reseed(self.steps)
+
+    def reseed(self, *tag: int) -> None:
+        """Seeds the next reset of every env from the run's seed, the env's index, the restarts and `tag`."""
+        self._reseed = {i: int(np.random.SeedSequence([self.seed, i, self.restarts, *tag]).generate_state(1)[0])
+                        for i in range(len(self.envs))}
 
     def __call__(self, policy: Policy, steps: int = 0, episodes: int = 0) -> None:
         """Runs until `steps` vector steps (each steps every env once) or `episodes` finished."""

@@ -95,4 +95,4 @@ class Lockstep:
         if self.save is not None:
             return EnvFailed(f"{error}; stopped at step {step:,} with a checkpoint in {self.save()}; "
                              f"the same command continues")
-        return EnvFailed(f"{error}; stopped at step {step:,} while prefilling, before the first checkpoint")
+        return EnvFailed(f"{error}; stopped at step {step:,} while prefilling, which no checkpoint holds")

@@ -94,7 +94,7 @@ class Trainer:
             with ProgressBar(self.settings.steps, self.step, show) as self.progress:
                 self._eval_prefill()
                 self._rate.restart(self.step)  # env steps per second of the counted steps from here on
-                if not resumed or not self._replays_ready():
+                if not resumed or self.step < self.settings.train_fill or not self._replays_ready():
                     self._prefill()
                 self._train()
             if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
@@ -119,6 +119,7 @@ class Trainer:
             return len(steps) >= fill and replay.episodes > 0
 
         self.driver.reset()
+        self._fresh_streams(0, replay)
         self._run(Phase("eval prefill", self.random_agent,
                         [replay.add, self._lengths.add, lambda t, worker: steps.append(worker)],
                         [self._lengths.check], done, together=False))  # the lead's alone: no other rank has one
@@ -129,12 +130,22 @@ class Trainer:
         s = self.settings
         if self.step < s.train_fill or not self._replays_ready():
             print(f"[train] prefilling the replay with the random agent ({s.train_fill:,} steps)")
+            self._fresh_streams(1, self.replay)
             self._run(Phase("prefill", self.random_agent, self._record + [self._lengths.add],
                             self._periodic + [self._lengths.check],
                             lambda: self.step >= s.steps or (self.step >= s.train_fill and self._replays_ready())))
+        if self.step < s.train_fill:  # `--steps` ended the prefill; the same run with more steps goes on with it
+            return
         for _ in range(s.pretrain if self._replays_ready() else 0):
             self._update()
         self.driver.state = None  # the envs continue their episodes under the agent
+
+    def _fresh_streams(self, prefill: int, replay: Replay) -> None:
+        # Each prefill takes its own streams of env seeds and random actions, apart from the other prefill's and
+        # from those of the episodes its replay already holds: a run stopped while prefilling (no checkpoint)
+        # starts with the same seeds again, and would otherwise write the same episodes once more.
+        self.driver.reseed(prefill, replay.steps)
+        self.random_agent.reseed(prefill, replay.steps)
 
     def _train(self) -> None:
         """The agent acts, with an update every `train_every` env steps and a checkpoint every `save_every`."""
