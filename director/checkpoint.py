@@ -156,6 +156,11 @@ def save(path: str | pathlib.Path, state: dict[str, Any]) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+# A device or host short of memory while a checkpoint loads: nothing is wrong with the file, so these pass
+# through every handler that would call the checkpoint damaged.
+OUT_OF_MEMORY = (torch.cuda.OutOfMemoryError, MemoryError)
+
+
 def load(path: str | pathlib.Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Loads a state dict saved by `save`; a bad file raises CheckpointError."""
     path = pathlib.Path(path)
@@ -163,6 +168,8 @@ def load(path: str | pathlib.Path, map_location: str | torch.device = "cpu") -> 
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
+    except OUT_OF_MEMORY:
+        raise
     except Exception as error:  # torch raises many types for a damaged file
         raise CheckpointError(
             f"checkpoint {path} is corrupt or was not written by director "
@@ -174,6 +181,8 @@ def load_into(module: Any, state: dict[str, Any], name: str) -> None:
     """`module.load_state_dict(state)` with an error that names what differs."""
     try:
         module.load_state_dict(state)
+    except OUT_OF_MEMORY:
+        raise
     except (RuntimeError, KeyError, ValueError, TypeError) as error:
         first = str(error).strip().splitlines()
         detail = " ".join(line.strip() for line in first[:4])
@@ -293,8 +302,8 @@ def check_usable(path: pathlib.Path, state: dict[str, Any], use) -> None:
         raise
     except CheckpointError as error:
         raise CheckpointError(f"{path}: {error}") from None
-    except torch.cuda.OutOfMemoryError:
-        raise  # the device is short of memory; nothing is wrong with the file
+    except OUT_OF_MEMORY:
+        raise
     except APPLY_ERRORS as error:
         detail = f"{type(error).__name__}: {error}".splitlines()[0]
         raise CheckpointError(f"checkpoint {path} is incomplete or not a director checkpoint "

@@ -116,5 +116,25 @@ def test_set_aside_false_skips_without_renaming(tmp_path):
     assert state["step"] == 10 and len(folder.paths()) == 2
 
 
+@pytest.mark.parametrize("where", ["reading", "applying"])
+@pytest.mark.parametrize("error", [torch.cuda.OutOfMemoryError, MemoryError])
+def test_running_out_of_memory_while_loading_is_raised_and_renames_nothing(tmp_path, monkeypatch, where, error):
+    folder = _folder(tmp_path)
+    before = _names(folder)
+    if where == "reading":
+        monkeypatch.setattr(torch, "load", lambda *args, **kwargs: (_ for _ in ()).throw(error("out of memory")))
+        use = _fits
+    else:
+        class Short(torch.nn.Module):
+            def load_state_dict(self, state, strict=True, assign=False):
+                raise error("out of memory")
+        use = lambda state: ckpt.load_into(Short(), state["agent"], "agent")  # noqa: E731
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "trying an older checkpoint"
+        with pytest.raises(error, match="out of memory"):
+            folder.load_latest(use=use)
+    assert _names(folder) == before
+
+
 def test_an_empty_folder_has_no_checkpoint(tmp_path):
     assert ckpt.CheckpointDir(tmp_path / "none").load_latest(use=_fits) is None
