@@ -1,6 +1,8 @@
 """When the loop acts: `Every`, the named clocks and their state, stop requests."""
 
+import io
 import signal
+import sys
 
 import pytest
 
@@ -72,6 +74,33 @@ def test_a_repeated_signal_interrupts_at_once_unless_a_launcher_forwards_signals
         signal.raise_signal(signal.SIGINT)
         signal.raise_signal(signal.SIGINT)
         assert stop.signal == signal.SIGINT
+
+
+class _SignalInsideAWrite(io.RawIOBase):
+    """A raw stream that receives SIGTERM in the middle of its first write (its buffer's lock held)."""
+
+    def __init__(self):
+        self.written, self.signalled = bytearray(), False
+
+    def writable(self):
+        return True
+
+    def write(self, data):
+        if not self.signalled:
+            self.signalled = True
+            signal.raise_signal(signal.SIGTERM)
+        self.written += bytes(data)
+        return len(data)
+
+
+def test_a_signal_in_the_middle_of_a_write_to_stdout_still_stops_the_loop(monkeypatch, capfd):
+    raw = _SignalInsideAWrite()
+    monkeypatch.setattr(sys, "stdout", io.TextIOWrapper(io.BufferedWriter(raw)))
+    with StopSignals() as stop:
+        print("a progress line", flush=True)  # the handler's own message cannot re-enter this write
+        assert stop.signal == signal.SIGTERM
+    assert raw.written == b"a progress line\n"
+    assert "[train] SIGTERM: stopping after this step" in capfd.readouterr().err
 
 
 def test_signals_are_caught_inside_the_block_and_restored_after():

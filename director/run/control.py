@@ -4,6 +4,7 @@ clock) and stop requests (`StopSignals`)."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import pathlib
 import signal
 import threading
@@ -166,4 +167,11 @@ class StopSignals:
             return
         self.signal = number
         hint = " (Ctrl-C again: at once)" if self.repeated else ""
-        say(f"\n[train] {signal.Signals(number).name}: stopping after this step{hint}")
+        message = f"\n[train] {signal.Signals(number).name}: stopping after this step{hint}"
+        try:
+            say(message)
+        except RuntimeError:  # the signal came in the middle of a write to stdout, which may not be re-entered
+            try:
+                os.write(2, (message + "\n").encode())
+            except OSError:  # stderr is gone as well; the stop itself still happens
+                pass
