@@ -48,8 +48,22 @@ class LogdirLock:
         """Takes the lock or raises LogdirLocked at once (no waiting); StorageError if the folder is unusable."""
         if self._fd is not None:
             return self
+        self._created_logdir = not self.logdir.exists()
+        fd = self._open_and_lock()
+        while not _is_at(fd, self.path):
+            # Locked a file that a releasing holder had just removed (see `release`); the next start would
+            # create and lock a new one, so this lock would not keep it out. Take the file that is there now.
+            os.close(fd)
+            fd = self._open_and_lock()
+        record = {"pid": os.getpid(), "purpose": self.purpose, "command": " ".join(sys.argv),
+                  "since": time.strftime("%Y-%m-%d %H:%M:%S")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+        self._fd = fd
+        return self
+
+    def _open_and_lock(self) -> int:
         try:
-            self._created_logdir = not self.logdir.exists()
             self.logdir.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
         except OSError as error:  # a read-only folder, a name too long, a file in the way
@@ -63,19 +77,15 @@ class LogdirLock:
                 raise
             raise LogdirLocked(f"the logdir {self.logdir} is in use by {holder}; wait for it to finish, "
                                f"stop it, or choose another --logdir") from None
-        record = {"pid": os.getpid(), "purpose": self.purpose, "command": " ".join(sys.argv),
-                  "since": time.strftime("%Y-%m-%d %H:%M:%S")}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
-        self._fd = fd
-        return self
+        return fd
 
     def release(self) -> None:
         if self._fd is None:
             return
         fd, self._fd = self._fd, None
         if self._created_logdir and _only_entry(self.logdir, LOCK_NAME):
-            # Unlinked while still held, so no other start can have taken it in between.
+            # Unlinked while still held: a start that opened the file before this can lock it only after the
+            # close, and then finds it gone from the folder and opens a new one (`acquire`).
             _remove_quietly(self.path)
             os.close(fd)
             try:
@@ -100,6 +110,16 @@ def _read_holder(fd: int) -> str:
     except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError):
         return "another process (which has not yet written its pid)"
     return f"process {pid}" + (f" ({command})" if command else "")
+
+
+def _is_at(fd: int, path: pathlib.Path) -> bool:
+    """Whether the open file `fd` is the file that `path` names now."""
+    try:
+        here = os.stat(path)
+    except OSError:
+        return False
+    mine = os.fstat(fd)
+    return (mine.st_dev, mine.st_ino) == (here.st_dev, here.st_ino)
 
 
 def _only_entry(folder: pathlib.Path, name: str) -> bool:

@@ -1,5 +1,6 @@
 """The logdir lock: one holder at a time, the holder named, released on any exit, never stale."""
 
+import fcntl
 import json
 import os
 import signal
@@ -63,3 +64,23 @@ def test_lock_that_created_the_logdir_removes_it_when_nothing_else_was_written(t
     existing.mkdir()
     LogdirLock(existing).acquire().release()
     assert existing.is_dir()  # a folder the lock did not create is left in place
+
+
+def test_a_start_that_locks_the_file_a_releasing_holder_removed_takes_the_new_one(tmp_path, monkeypatch):
+    # The race: a second start opens `.lock`; the first holder (which created the logdir) removes the file and
+    # releases; only then does the second lock its open file, which is no longer in the folder.
+    logdir = tmp_path / "fresh"
+    first = LogdirLock(logdir).acquire()
+    real_flock, opened = fcntl.flock, []
+
+    def release_first_in_between(fd, operation):
+        if not opened:
+            opened.append(fd)
+            first.release()
+        return real_flock(fd, operation)
+    monkeypatch.setattr(fcntl, "flock", release_first_in_between)
+    second = LogdirLock(logdir).acquire()
+    monkeypatch.setattr(fcntl, "flock", real_flock)
+    with pytest.raises(LogdirLocked, match=f"in use by process {os.getpid()}"):
+        LogdirLock(logdir).acquire()  # a third start is kept out: the second holds the file in the folder
+    second.release()
