@@ -99,6 +99,24 @@ def append_bytes(path: str | pathlib.Path, data: bytes) -> None:
         os.close(fd)
 
 
+def sync_file(path: str | pathlib.Path | None) -> None:
+    """Waits until what was appended to `path` is on the disk (fsync); a path that is None or absent is skipped."""
+    if path is None:
+        return
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return
+    except OSError as error:
+        raise StorageError(error.errno, f"cannot sync {path}: {_reason(error)}") from error
+    try:
+        os.fsync(fd)
+    except OSError as error:
+        raise StorageError(error.errno, f"cannot sync {path}: {_reason(error)}") from error
+    finally:
+        os.close(fd)
+
+
 def check_writable(directory: str | pathlib.Path) -> None:
     """Creates `directory` if needed and checks that files can be created in it."""
     directory = pathlib.Path(directory)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable, storage_error
+from director.checkpoint import StorageError, append_bytes, atomic_write_bytes, check_writable, storage_error, sync_file
 from director.console import say
 
 
@@ -340,6 +340,13 @@ class Logger:
     def flush(self) -> None:
         if self.tensorboard:
             self.tensorboard.flush()
+
+    def sync(self) -> None:
+        """Flushes, then waits until the metric files are on the disk: a checkpoint written after this never
+        outlives (a power loss) the records of the steps before it."""
+        self.flush()
+        for path in (self.jsonl.path, self.csv and self.csv.path, self.tensorboard and self.tensorboard.events.path):
+            sync_file(path)
 
     def close(self, quiet: bool = False) -> None:
         """Closes the event file; `quiet` drops a StorageError (while another error is reported)."""

@@ -1,6 +1,8 @@
 """The training loop (docs/algorithm.md §9.2): its phases, and a random-agent run that resumes."""
 
 import json
+import os
+import pathlib
 import signal
 import types
 
@@ -189,6 +191,23 @@ def test_more_steps_after_a_run_that_ended_while_prefilling_finish_the_prefill_f
     policy = [c[1] for c in agent.calls if c[0] == "policy"]
     updates = [c[1] for c in agent.calls if c[0] == "update"]
     assert policy[0] == 60 and updates[:3] == [60, 60, 61]  # pretrain's 2 updates, then the first train update
+
+
+def test_the_metric_files_reach_the_disk_before_each_checkpoint(tmp_path, monkeypatch):
+    # A power loss must not leave a checkpoint at step S without the records before S (the resumed run would
+    # then have a gap): every checkpoint's fsync comes after one of metrics.jsonl and the event file.
+    synced = []
+    fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: synced.append(os.readlink(f"/proc/self/fd/{fd}")) or fsync(fd))
+    trainer, _ = recording_trainer(tmp_path, **{"train.save_every": 20})
+    trainer.logger = Logger(tmp_path, terminal=False, tensorboard=True)
+    trainer.run()
+    trainer.driver.close()
+    names = [pathlib.Path(path).name for path in synced]
+    checkpoints = [i for i, name in enumerate(names) if name.startswith(".ckpt_")]  # their temporary files
+    assert len(checkpoints) >= 3
+    for i in checkpoints:
+        assert names[i - 2] == "metrics.jsonl" and names[i - 1].startswith("events.out.tfevents.")
 
 
 def test_the_first_goal_video_holds_a_whole_episode_of_the_agent(tmp_path):

@@ -48,7 +48,11 @@ class RunCheckpoints:
     def save(self) -> pathlib.Path:
         """Writes a checkpoint (the lead, with every rank's own parts); returns its path on every rank."""
         state = self.state_dict()
-        return distributed.from_lead(lambda: self.checkpoints.save(self.trainer.step, state))
+
+        def write() -> pathlib.Path:
+            self.trainer.logger.sync()  # the records up to this step reach the disk before the checkpoint does
+            return self.checkpoints.save(self.trainer.step, state)
+        return distributed.from_lead(write)
 
     def save_and_flush(self) -> pathlib.Path:
         """Before the run stops: the envs' unfinished episodes into the replay (a resumed run's envs start new
