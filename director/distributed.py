@@ -105,9 +105,9 @@ def rank_device(device: torch.device, where: World) -> torch.device:
 
 
 def backend(device: torch.device, choice: str, where: World) -> str:
-    """The process group's backend for ranks on `device` (after `rank_device`): gloo for CPU tensors; NCCL for
-    CUDA tensors when every local rank has a GPU of its own (NCCL refuses two ranks on one GPU, so gloo then
-    carries the CUDA tensors too)."""
+    """The process group's backend for ranks on `device` as configured (before `rank_device`, so that every rank
+    chooses alike): gloo for CPU tensors; NCCL for CUDA tensors when every local rank has a GPU of its own
+    (NCCL refuses two ranks on one GPU, so gloo then carries the CUDA tensors too)."""
     if choice not in DIST_BACKENDS:
         raise ConfigError(f"unknown dist.backend '{choice}'; known: {', '.join(DIST_BACKENDS)}")
     if device.type != "cuda":
@@ -115,8 +115,8 @@ def backend(device: torch.device, choice: str, where: World) -> str:
             raise ConfigError(f"dist.backend nccl needs CUDA devices, but the run is on {device}")
         return "gloo"
     gpus = torch.cuda.device_count()
-    own = device.index is None or device.index == where.local_rank % gpus  # not a cuda:N that all ranks share
-    shared = where.local_size > gpus or (where.local_size > 1 and not own)
+    # `cuda` gives each local rank a GPU of its own (rank_device) when there are enough; `cuda:N`, GPU N to all.
+    shared = where.local_size > gpus or (where.local_size > 1 and device.index is not None)
     if choice == "nccl" and shared:
         raise ConfigError(f"dist.backend nccl needs one GPU per rank, but {where.local_size} ranks share this "
                          f"machine's {gpus} GPU(s) ({device}); use dist.backend gloo or auto")
@@ -125,8 +125,12 @@ def backend(device: torch.device, choice: str, where: World) -> str:
     return "cpu:gloo,cuda:nccl"  # host-side agreement and objects through gloo, GPU tensors through NCCL
 
 
-def start(where: World, device: torch.device, choice: str = "auto", timeout: float = 600.0) -> World:
+def start(where: World, device: torch.device, choice: str = "auto", timeout: float = 600.0,
+          configured: torch.device | None = None) -> World:
     """Joins the run's process group (the launcher's env:// rendezvous); nothing for a world of one.
+
+    `device` is this rank's (after `rank_device`), `configured` the device the config names (the default: the
+    same), from which the backend is chosen.
 
     `timeout` bounds the rendezvous and every collective: a rank that does not arrive within it makes
     the others raise PeerLost. With NCCL, collectives then block the host until they finish or time out
@@ -135,7 +139,7 @@ def start(where: World, device: torch.device, choice: str = "auto", timeout: flo
     global _world
     if where.size == 1:
         return where
-    name = backend(device, choice, where)
+    name = backend(device if configured is None else configured, choice, where)
     # Before the group exists: torch._dynamo (which the first torch.optim optimiser imports) keeps references
     # to the process group that exists at its import, and a group it holds survives stop(); its gloo threads
     # are then freed during the interpreter's shutdown, and one still releasing a collective's tensors aborts

@@ -273,10 +273,12 @@ def test_the_backend_is_gloo_on_the_cpu_and_nccl_only_with_a_gpu_per_rank(monkey
     with pytest.raises(cfg.ConfigError, match="nccl needs CUDA devices"):
         distributed.backend(torch.device("cpu"), "nccl", two_local)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
-    own = torch.device("cuda", 1)
-    assert distributed.backend(own, "auto", two_local) == "cpu:gloo,cuda:nccl"
-    assert distributed.backend(own, "gloo", two_local) == "gloo"
-    assert distributed.rank_device(torch.device("cuda"), two_local) == own
+    ranks = [distributed.World(rank, 2, rank, 2) for rank in (0, 1)]
+    assert [distributed.backend(torch.device("cuda"), "auto", w) for w in ranks] == ["cpu:gloo,cuda:nccl"] * 2
+    assert distributed.backend(torch.device("cuda"), "gloo", two_local) == "gloo"
+    assert [distributed.rank_device(torch.device("cuda"), w).index for w in ranks] == [0, 1]
+    for index in (0, 1):  # cuda:N puts both ranks on GPU N: every rank chooses gloo, whichever its local rank
+        assert [distributed.backend(torch.device("cuda", index), "auto", w) for w in ranks] == ["gloo"] * 2
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)  # two ranks on one GPU: gloo carries its tensors
     assert distributed.backend(torch.device("cuda", 0), "auto", two_local) == "gloo"
     with pytest.raises(cfg.ConfigError, match="one GPU per rank"):

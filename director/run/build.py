@@ -206,7 +206,8 @@ def train(config, env_fn=None) -> None:
     try:
         where = distributed.launched()
         device = setup_torch(config, where)
-        distributed.start(where, device, config.dist.backend, config.dist.timeout)
+        distributed.start(where, device, config.dist.backend, config.dist.timeout,
+                          configured=resolve_device(config.device))
         try:
             distributed.check_same(cfg.flatten(config.to_dict()), "config")
             with lead_lock(logdir):
