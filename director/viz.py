@@ -102,10 +102,17 @@ def differing_keys(configs: list[dict]) -> list[str]:
     return [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]
 
 
-def describe(config: dict, keys: list[str]) -> str:
-    """'key=value, ...' of `keys` (at most 4 named)."""
-    label = ", ".join(f"{k}={config.get(k)}" for k in keys[:4])
-    return label + (f", +{len(keys) - 4} more" if len(keys) > 4 else "")
+def describe(config: dict, keys: list[str], named: int = 4) -> str:
+    """'key=value, ...' of `keys` (at most `named` named)."""
+    label = ", ".join(f"{k}={config.get(k)}" for k in keys[:named])
+    return label + (f", +{len(keys) - named} more" if len(keys) > named else "")
+
+
+def describe_apart(configs: list[dict], keys: list[str]) -> list[str]:
+    """`describe` of each config; those whose short labels would be alike name every key instead."""
+    short = [describe(config, keys) for config in configs]
+    return [describe(config, keys, len(keys)) if short.count(label) > 1 else label
+            for config, label in zip(configs, short)]
 
 
 def group_labels(groups: list[list[Run]]) -> list[str]:
@@ -113,11 +120,10 @@ def group_labels(groups: list[list[Run]]) -> list[str]:
     run names (also for runs without a config.yaml)."""
     configs = [g[0].config or {} for g in groups]
     differing = differing_keys([c for c in configs if c])  # runs without a config.yaml are named, not compared
+    described = describe_apart(configs, differing)
     labels = []
-    for group, config in zip(groups, configs):
-        if differing and group[0].config is not None:
-            label = describe(config, differing)
-        else:
+    for group, label in zip(groups, described):
+        if not differing or group[0].config is None:
             label = group[0].name if len(group) == 1 else " + ".join(r.name for r in group[:2])
         if len(group) > 1:
             label += f" ({len(group)} seeds)"
@@ -152,12 +158,14 @@ def method_keys(runs: list[Run]) -> list[str]:
 def methods(runs: list[Run]) -> list[tuple[str, list[Run]]]:
     """(label, runs) per method (the values of `method_keys`) over the runs with a config.yaml."""
     keys = method_keys(runs)
-    found: dict[str, list[Run]] = {}
+    found: dict[tuple[str, ...], list[Run]] = {}
     for run in runs:
         if run.config is not None:
-            label = describe(run.config, keys) if keys else f"agent={run.config.get('agent')}"
-            found.setdefault(label, []).append(run)
-    return list(found.items())
+            found.setdefault(tuple(repr(run.config.get(k)) for k in keys), []).append(run)
+    groups = list(found.values())
+    if not keys:
+        return [(f"agent={group[0].config.get('agent')}", group) for group in groups]
+    return list(zip(describe_apart([group[0].config for group in groups], keys), groups))
 
 
 class NormalizeError(ValueError):

@@ -12,7 +12,7 @@ from director import config as cfg
 from director.aggregate import binned_iqm_ci, iqm, iqm_interval
 from director.goal_strips import episode_goal_strip, goal_strip
 from director.logger import write_mp4
-from director.viz import Run, group_labels, group_runs
+from director.viz import Run, group_labels, group_runs, methods
 
 
 def test_binned_iqm_and_bootstrap_interval_against_hand_computation():
@@ -72,6 +72,21 @@ def test_runs_group_by_config_except_seed_and_logdir():
     assert [[r.name for r in g] for g in groups] == [["a0", "a1", "a2"], ["b"], ["x"]]
     assert group_labels(groups[:2]) == ["agent=dreamer (3 seeds)", "agent=random"]
     assert group_labels([groups[0]]) == ["a0 + a1 (3 seeds)"]
+
+
+def test_methods_that_differ_only_in_a_fifth_key_stay_apart_and_are_named_by_every_key():
+    # A baseline and five one-key ablations (keys a-e) on two tasks: six methods, not five.
+    base = {"agent": "director", "a": 0, "b": 0, "c": 0, "d": 0, "e": 0}
+    variants = [dict(base)] + [{**base, key: 1} for key in "abcde"]
+    runs = [Run(pathlib.Path(f"{task}_{i}"), {**config, "task": task}, [])
+            for task in ("x", "y") for i, config in enumerate(variants)]
+    found = methods(runs)
+    assert [[r.name for r in members] for _, members in found] == [[f"x_{i}", f"y_{i}"] for i in range(6)]
+    labels = [label for label, _ in found]
+    assert len(set(labels)) == 6
+    assert labels[0] == "a=0, b=0, c=0, d=0, e=0" and labels[5] == "a=0, b=0, c=0, d=0, e=1"
+    assert labels[1] == "a=1, b=0, c=0, d=0, +1 more"  # a short label where it tells the method apart
+    assert group_labels([[r] for r in runs[:6]])[0] == "a=0, b=0, c=0, d=0, e=0"
 
 
 def synthetic_goal_video(steps=5, size=16, samples=2, offset=0):
