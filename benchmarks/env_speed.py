@@ -29,11 +29,18 @@ SUITES = {
 }
 
 
+def make(task: str, options: dict, seed: int):
+    """The task's env at 64x64 with `seed`, each where its maker takes it (Pin Pad's takes no seed)."""
+    from director.envs import make_env, maker_options
+
+    takes = maker_options(task)
+    common = {key: value for key, value in {"size": [64, 64], "seed": seed}.items() if key in takes}
+    return make_env(task, **common, **options)
+
+
 def measure_single(task: str, options: dict, seconds: float, seed: int = 0) -> float:
     """Steps/s of one env in this process over about `seconds`."""
-    from director.envs import make_env
-
-    env = make_env(task, size=[64, 64], seed=seed, **options)
+    env = make(task, options, seed)
     env.reset(seed=seed)
     env.action_space.seed(seed)
     steps, start = 0, time.perf_counter()
@@ -52,9 +59,7 @@ def measure_workers(task: str, options: dict, seconds: float, workers: int, seed
     """Env steps/s summed over `workers` envs in an AsyncVectorEnv (forkserver)."""
     import gymnasium as gym
 
-    from director.envs import make_env
-
-    makers = [functools.partial(make_env, task, size=[64, 64], seed=seed + i, **options) for i in range(workers)]
+    makers = [functools.partial(make, task, options, seed + i) for i in range(workers)]
     envs = gym.vector.AsyncVectorEnv(makers, context="forkserver")
     envs.reset(seed=seed)
     envs.action_space.seed(seed)

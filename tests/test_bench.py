@@ -224,3 +224,18 @@ def test_time_calls_runs_between_outside_the_timing():
     durations, _ = bench.time_calls(lambda: None, steps=4, seconds=0.01, sync=lambda: None,
                                     between=lambda: time.sleep(0.02))
     assert len(durations) == 4
+
+
+def test_env_speed_builds_each_task_with_the_options_its_maker_takes():
+    # benchmarks/env_speed.py gives every env 64x64 frames and a seed; Pin Pad's maker takes no seed.
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "env_speed.py"
+    spec = importlib.util.spec_from_file_location("env_speed", path)
+    env_speed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(env_speed)
+    env = env_speed.make("pinpad_five", {}, seed=3)
+    obs, _ = env.reset(seed=3)
+    assert obs["image"].shape == (64, 64, 3)
+    env.close()
+    assert env_speed.measure_single("pinpad_five", {}, seconds=0.05) > 0
