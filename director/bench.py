@@ -261,6 +261,12 @@ def _synchronizer(device: torch.device) -> Callable[[], None]:
     return lambda: None
 
 
+def learner_bound_rate(train_every: int, envs: int, train_steps: int, update_s: float, policy_s: float) -> float:
+    """Env steps/s when only the agent takes time: `train_steps` updates per `train_every` env steps, which take
+    train_every / envs policy calls (one per vector step)."""
+    return train_every / (train_steps * update_s + train_every / envs * policy_s)
+
+
 def time_calls(fn: Callable[[], Any], steps: int, seconds: float, sync: Callable[[], None],
                between: Callable[[], Any] | None = None) -> tuple[list[float], float]:
     """Runs `fn` `steps` times or until its calls have taken `seconds` (at least once); `between`,
@@ -421,9 +427,8 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     _, growth = peak_tensor_growth(lambda: agent.update(batch), device)
     achieved = flops["total"] / train["s_per_call"] / 1e9
 
-    every, envs = config.train.train_every, config.env.amount
-    # One update per `train_every` env steps = train_every / envs policy calls (env time not included).
-    learner_bound = every / (train["s_per_call"] + every / envs * policy["s_per_call"])
+    every, envs, updates = config.train.train_every, config.env.amount, config.train.train_steps
+    learner_bound = learner_bound_rate(every, envs, updates, train["s_per_call"], policy["s_per_call"])
     params = {name: sum(p.numel() for p in module.parameters()) for name, module in agent.nets.named_children()}
     return {
         "agent": config.agent, "task": config.task, "presets": presets, "code": _code_version(),
@@ -431,7 +436,8 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
         "sizes": {"batch_size": config.batch_size, "chunk": config.replay.chunk,
                   "imag_horizon": config.imag_horizon, "deter": config.rssm.deter, "units": config.rssm.units,
                   "stoch": config.rssm.stoch, "classes": config.rssm.classes,
-                  "cnn_depth": config.encoder.cnn_depth, "train_every": every, "envs": envs},
+                  "cnn_depth": config.encoder.cnn_depth, "train_every": every, "train_steps": updates,
+                  "envs": envs},
         "params": params,
         "machine": {"device": str(device), "cpu": _cpu_name(),
                     "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
@@ -511,8 +517,9 @@ def format_table(r: dict[str, Any]) -> str:
         *[(f"    {name}", _gflop(v)) for name, v in f["forward"].items()],
         ("    backward + rest", _gflop(f["backward_and_outside"])),
         ("matmul peak", f"{peak['size']}x{peak['size']} on {m['threads']} thread(s): {peak_text}"),
-        ("learner bound", f"{r['env_steps_per_s_learner_bound']:.1f} env steps/s (an update every "
-                          f"{s['train_every']} env steps, {s['envs']} envs; env time excluded)"),
+        ("learner bound", f"{r['env_steps_per_s_learner_bound']:.1f} env steps/s ({s.get('train_steps', 1)} "
+                          f"update(s) every {s['train_every']} env steps, {s['envs']} envs, the policy timed at "
+                          f"batch {POLICY_BATCH}; env time excluded)"),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

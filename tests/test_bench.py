@@ -239,3 +239,9 @@ def test_env_speed_builds_each_task_with_the_options_its_maker_takes():
     assert obs["image"].shape == (64, 64, 3)
     env.close()
     assert env_speed.measure_single("pinpad_five", {}, seconds=0.05) > 0
+
+
+def test_the_learner_bound_counts_every_update_of_a_train_step():
+    # 16 env steps over 4 envs: 4 policy calls of 0.01 s, and 2 updates of 1 s: 16 / 2.04 env steps/s.
+    assert bench.learner_bound_rate(16, 4, 2, 1.0, 0.01) == pytest.approx(16 / 2.04)
+    assert bench.learner_bound_rate(16, 4, 1, 1.0, 0.01) == pytest.approx(16 / 1.04)
