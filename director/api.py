@@ -79,8 +79,10 @@ class TrainedAgent:
     """A trained agent that acts on the observations of its env, one env at a time.
 
     Attributes: `config` (the run's config), `step` (the env step of the checkpoint), `checkpoint`
-    (its path), `observation_space` and `action_space` of the env as the agent sees it, and
-    `agent`, the Director, Dreamer or random agent itself.
+    (its path), `observation_space` and `action_space` of the env as the agent sees it, `repeat` (for how
+    many steps of the env that `act` works on each action is held: the run's `env.repeat` for `gym:` and
+    `custom:` tasks, 1 for the built-in suites, whose `make_env` repeats inside), and `agent`, the
+    Director, Dreamer or random agent itself.
     """
 
     def __init__(self, config: cfg.Config, logdir: pathlib.Path, checkpoint: pathlib.Path | None, device,
@@ -95,6 +97,7 @@ class TrainedAgent:
         # The newest usable checkpoint (or `checkpoint`); nothing in the logdir is changed.
         self.checkpoint, state = load_weights(self.agent, logdir, checkpoint, device, set_aside=False)
         self.step = int(state.get("step", 0))
+        self.repeat = int(config.env.repeat) if config.task.startswith(("gym:", "custom:")) else 1
 
     def act(self, obs: Any, state: Any = None, reward: float = 0.0, deterministic: bool = True) -> tuple[Any, Any]:
         """(action for the env, the agent's next state) for one observation of the env.

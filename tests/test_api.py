@@ -25,6 +25,7 @@ def test_train_writes_the_cli_files_and_load_acts_like_the_agents_policy(tmp_pat
 
     agent = director.load(logdir)
     assert agent.step == 250 and agent.config.agent == "dreamer" and agent.config.replay.chunk == 8
+    assert agent.repeat == 1
     env = gym.make("CartPole-v1")
     obs, _ = env.reset(seed=0)
     action, state = agent.act(obs)  # a raw CartPole observation: float64 [4]
@@ -65,8 +66,8 @@ class Shuttle(gym.Env):
 def test_an_env_fn_trains_in_process_when_it_cannot_be_pickled_and_load_needs_it_again(tmp_path):
     make = lambda: Shuttle()  # noqa: E731 - a lambda cannot be pickled for worker processes
     logdir = director.train(env_fn=make, steps=200, configs=["debug"], logdir=tmp_path / "run",
-                            overrides={**FAST, "env.size": [16, 16], "env.parallel": "process",
-                                       "encoder.cnn_kernels": [4, 4], "decoder.cnn_kernels": [6, 6]})
+                            overrides={**FAST, "env.size": [16, 16], "env.parallel": "process", "env.repeat": 2,
+                                       "replay.chunk": 6, "encoder.cnn_kernels": [4, 4], "decoder.cnn_kernels": [6, 6]})
     agent = director.load(logdir, env_fn=make)
     torch.manual_seed(0)  # the manager samples its goals also in eval mode
     assert agent.config.task == "custom:lambda" and agent.config.env.parallel == "none"
@@ -79,6 +80,7 @@ def test_an_env_fn_trains_in_process_when_it_cannot_be_pickled_and_load_needs_it
     outputs, _ = agent.agent.policy(batch, None, "eval")
     # The agent's [-1, 1] action mapped onto the env's own bounds [0, 4] (unclipped, as in training).
     np.testing.assert_allclose(action, (outputs["action"][0] + 1) / 2 * 4, rtol=1e-5, atol=1e-5)
-    assert agent.evaluate(episodes=1)["lengths"] == [12]
+    assert agent.repeat == 2  # each action for 2 steps of the raw env, as in training and `evaluate`
+    assert agent.evaluate(episodes=1)["lengths"] == [6]
     with pytest.raises(EnvError, match="trained with an env_fn; pass it again"):
         director.load(logdir)
