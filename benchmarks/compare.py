@@ -127,9 +127,16 @@ def _git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
 
 
+def unique_names(names: list[str]) -> list[str]:
+    """The two sides' names, told apart by `#1` and `#2` when they are alike (a revision against itself, to see
+    the noise: its timings must not be pooled)."""
+    return [f"{name} #{i + 1}" for i, name in enumerate(names)] if len(set(names)) < len(names) else names
+
+
 class Worker:
     def __init__(self, name: str, folder: pathlib.Path, request: dict):
         self.name = name
+        self.threads = 1  # torch threads, as the worker reports when it is ready
         env = {**os.environ, "PYTHONPATH": str(folder)}
         self.process = subprocess.Popen([sys.executable, __file__, "--worker"], cwd=folder, env=env,
                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
@@ -173,13 +180,14 @@ def main(argv: list[str]) -> int:
     workers: list[Worker] = []
     try:
         sides = [split_side(rev) for rev in revisions]
-        names = [export(rev, scratch / f"rev{i}") + (f" {','.join(f'{k}={v}' for k, v in extra.items())}"
-                                                      if extra else "")
-                 for i, (rev, extra) in enumerate(sides)]
+        names = unique_names([export(rev, scratch / f"rev{i}") + (f" {','.join(f'{k}={v}' for k, v in extra.items())}"
+                                                                   if extra else "")
+                              for i, (rev, extra) in enumerate(sides)])
         for i, name in enumerate(names):  # built and warmed up one after the other
             request = {"presets": presets, "overrides": {**overrides, **sides[i][1]}, "warmup": options["warmup"]}
             workers.append(Worker(name, scratch / f"rev{i}", request))
             ready = workers[-1].receive()
+            workers[-1].threads = ready["threads"]
             print(f"[compare] {name}: ready ({ready['threads']} thread(s), precision {ready['precision']})",
                   flush=True)
         load_before = os.getloadavg()
@@ -193,7 +201,7 @@ def main(argv: list[str]) -> int:
                 w.send({"steps": options["steps"]})
                 result = w.receive()
                 times[w.name] += result["durations"]
-                shares[w.name].append(result["cpu"] / sum(result["durations"]) / ready["threads"])
+                shares[w.name].append(result["cpu"] / sum(result["durations"]) / w.threads)
             for w in workers:
                 medians.append(statistics.median(times[w.name][-options["steps"]:]))
             ratios.append(medians[0] / medians[1])

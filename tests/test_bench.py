@@ -1,7 +1,9 @@
 """Tests for director/bench.py: the synthetic batch, the FLOP accounting and the command's JSON."""
 
 import functools
+import importlib.util
 import json
+import pathlib
 import time
 
 import gymnasium as gym
@@ -226,14 +228,18 @@ def test_time_calls_runs_between_outside_the_timing():
     assert len(durations) == 4
 
 
+def _benchmark_script(name):
+    """A script of benchmarks/ as a module (the folder is not a package)."""
+    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def test_env_speed_builds_each_task_with_the_options_its_maker_takes():
     # benchmarks/env_speed.py gives every env 64x64 frames and a seed; Pin Pad's maker takes no seed.
-    import importlib.util
-    import pathlib
-    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "env_speed.py"
-    spec = importlib.util.spec_from_file_location("env_speed", path)
-    env_speed = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(env_speed)
+    env_speed = _benchmark_script("env_speed")
     env = env_speed.make("pinpad_five", {}, seed=3)
     obs, _ = env.reset(seed=3)
     assert obs["image"].shape == (64, 64, 3)
@@ -245,3 +251,9 @@ def test_the_learner_bound_counts_every_update_of_a_train_step():
     # 16 env steps over 4 envs: 4 policy calls of 0.01 s, and 2 updates of 1 s: 16 / 2.04 env steps/s.
     assert bench.learner_bound_rate(16, 4, 2, 1.0, 0.01) == pytest.approx(16 / 2.04)
     assert bench.learner_bound_rate(16, 4, 1, 1.0, 0.01) == pytest.approx(16 / 1.04)
+
+
+def test_compare_tells_a_revision_against_itself_apart():
+    compare = _benchmark_script("compare")
+    assert compare.unique_names(["abc1234", "abc1234"]) == ["abc1234 #1", "abc1234 #2"]
+    assert compare.unique_names(["abc1234", "abc1234 threads=2"]) == ["abc1234", "abc1234 threads=2"]
