@@ -353,8 +353,10 @@ def parse_args(argv: list[str]) -> tuple[list[str], dict[str, Any], dict[str, An
     for key, default in OPTIONS.items():
         if key in overrides:
             options[key] = cfg.coerce(f"--{key}", overrides.pop(key), default)
-    if options["steps"] < 1 or options["warmup"] < 1 or options["policy-steps"] < 1:
-        raise cfg.ConfigError("--steps, --warmup and --policy-steps need integers >= 1")
+    if options["steps"] < 1 or options["warmup"] < 1 or options["policy-steps"] < 1 or options["peak-size"] < 1:
+        raise cfg.ConfigError("--steps, --warmup, --policy-steps and --peak-size need integers >= 1")
+    if options["seconds"] <= 0 or options["peak-seconds"] <= 0:
+        raise cfg.ConfigError("--seconds and --peak-seconds need numbers > 0")
     return names or list(DEFAULT_PRESETS), overrides, options
 
 

@@ -95,13 +95,21 @@ def cmd_train(argv: list[str]) -> int:
     return 0
 
 
+def _pattern(text: str) -> re.Pattern:
+    """The PATTERN argument of `envs` and `keys` as a regex; a malformed one is a ConfigError (one line)."""
+    try:
+        return re.compile(text)
+    except re.error as error:
+        raise cfg.ConfigError(f"the pattern '{text}' is not a regular expression: {error}") from None
+
+
 def cmd_envs(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="director envs", description="List tasks and their spaces.")
     parser.add_argument("pattern", nargs="?", default=".*", help="regex over task names")
     parser.add_argument("--no-spaces", action="store_true", help="only list names (no env is built)")
     args = parser.parse_args(argv)
     from director.envs import SUITES, make_env
-    pattern = re.compile(args.pattern)
+    pattern = _pattern(args.pattern)
     for suite in SUITES.values():
         tasks = [t for t in suite.tasks if pattern.search(t)]
         if not tasks:
@@ -144,7 +152,7 @@ def cmd_keys(argv: list[str]) -> int:
     parser.add_argument("pattern", nargs="?", default=".*", help="regex searched in the dotted keys")
     args = parser.parse_args(argv)
     from director import config_docs
-    pattern = re.compile(args.pattern)
+    pattern = _pattern(args.pattern)
     defaults = cfg.defaults().flat
     for key, value in defaults.items():
         if pattern.search(key):

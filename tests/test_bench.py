@@ -213,6 +213,10 @@ def test_options_are_split_from_config_overrides():
     assert bench.parse_args(["--precision", "bf16"])[:2] == (["pinpad", "small"], {"precision": "bf16"})
     with pytest.raises(cfg.ConfigError, match="--steps"):
         bench.parse_args(["--steps", "0"])
+    with pytest.raises(cfg.ConfigError, match="--peak-size need"):  # a 0x0 matmul: a peak of 0, then 1/0
+        bench.parse_args(["--peak-size", "0"])
+    with pytest.raises(cfg.ConfigError, match="--peak-seconds need"):
+        bench.parse_args(["--peak-seconds", "-1"])
 
 
 def test_time_calls_runs_between_outside_the_timing():

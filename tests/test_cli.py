@@ -1,3 +1,5 @@
+import pytest
+
 from director import cli
 from director import config as cfg
 from director.envs import SUITES
@@ -68,6 +70,13 @@ def test_version_and_train_help(capsys):
                 assert len(line.split()) > 2  # the preset's one line
         assert "--replay.chunk" in out and "(default: 64)" in out and "regex over dotted paths" in out
         assert "director keys" in out and "docs/config_keys.md" in out
+
+
+@pytest.mark.parametrize("command", ["envs", "keys"])
+def test_a_pattern_that_is_not_a_regex_is_one_line(command, capsys):
+    assert cli.main([command, "["]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: the pattern '[' is not a regular expression") and "Traceback" not in err
 
 
 def test_keys_lists_defaults_and_meanings(capsys):
