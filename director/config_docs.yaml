@@ -98,7 +98,7 @@ keys:
 
   # --- train
   train.steps: 'budget in env steps, summed over the envs (of every process under torchrun); training stops with a checkpoint there'
-  train.train_every: 'env steps (summed over envs) between updates; the replay ratio is batch_size x chunk / train_every'
+  train.train_every: 'env steps (summed over envs) between updates; the replay ratio is batch_size x chunk x train_steps / train_every (times the ranks of a distributed run, each of which trains on its own batch)'
   train.train_steps: 'updates each time one is due'
   train.train_fill: 'env steps of random actions in the replay before training begins'
   train.eval_fill: 'env steps of random actions in the eval replay, whose batches only feed the eval/ reports; 0: none'

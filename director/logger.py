@@ -182,7 +182,11 @@ class CSVOutput:
 class WandbOutput:
     """Scalars, images and videos to Weights & Biases (`pip install 'director-rl[wandb]'`).
 
-    The run id is kept in `logdir/wandb_id`, so a resumed training run continues the same W&B run.
+    The run id is kept in `logdir/wandb_id`, so a resumed training run continues the same W&B run. Unlike the
+    files, W&B cannot take back what it was sent: after a crash, the steps between the checkpoint and the
+    crash stay in the W&B run as the crashed attempt logged them, and W&B ignores the resumed run's records of
+    those steps (its steps must rise). The W&B run starts at the first record, so a start that fails before
+    it leaves no W&B run and no `wandb_id`.
     """
 
     def __init__(self, logdir: pathlib.Path, project: str, config: Mapping[str, Any] | None = None):
@@ -192,12 +196,18 @@ class WandbOutput:
             from director.config import ConfigError
             raise ConfigError("logger.outputs: the wandb output needs the wandb package; "
                               "pip install 'director-rl[wandb]'") from None
-        self.wandb = wandb
-        id_file = logdir / "wandb_id"
-        run_id = id_file.read_text().strip() if id_file.exists() else wandb.util.generate_id()
-        atomic_write_bytes(id_file, run_id.encode())
-        self.run = wandb.init(project=project, dir=str(logdir), name=logdir.name, id=run_id, resume="allow",
-                              config=dict(config or {}))
+        self.wandb, self.logdir, self.project, self.config = wandb, logdir, project, dict(config or {})
+        self._run = None
+
+    @property
+    def run(self):
+        if self._run is None:
+            id_file = self.logdir / "wandb_id"
+            run_id = id_file.read_text().strip() if id_file.exists() else self.wandb.util.generate_id()
+            atomic_write_bytes(id_file, run_id.encode())
+            self._run = self.wandb.init(project=self.project, dir=str(self.logdir), name=self.logdir.name,
+                                        id=run_id, resume="allow", config=self.config)
+        return self._run
 
     def __call__(self, step: int, scalars: Mapping[str, float]) -> None:
         self.run.log({k: v for k, v in scalars.items() if math.isfinite(v)}, step=int(step))
@@ -209,7 +219,8 @@ class WandbOutput:
         self.run.log({name: self.wandb.Video(str(path), fps=fps, format="mp4")}, step=int(step))
 
     def close(self) -> None:
-        self.run.finish()
+        if self._run is not None:
+            self._run.finish()
 
 
 OUTPUTS = ("terminal", "jsonl", "tensorboard", "csv", "wandb")

@@ -102,6 +102,8 @@ class FakeWandb:
 def test_wandb_output_logs_scalars_images_videos_and_keeps_its_run_id(tmp_path, monkeypatch):
     fake = FakeWandb()
     monkeypatch.setitem(sys.modules, "wandb", fake)
+    Logger(tmp_path, outputs=("jsonl", "wandb")).close()  # a start that fails before its first record
+    assert fake.calls == [] and not (tmp_path / "wandb_id").exists()
     logger = Logger(tmp_path, outputs=("jsonl", "wandb"), wandb_project="proj", config={"seed": 3})
     logger.log(5, {"x": 1.0, "y": float("inf"), "pic": np.zeros((4, 4, 3), np.uint8),
                    "clip": np.zeros((2, 4, 4, 3), np.uint8)})
@@ -116,8 +118,8 @@ def test_wandb_output_logs_scalars_images_videos_and_keeps_its_run_id(tmp_path, 
     assert fake.calls[-1] == ("finish",)
     assert (tmp_path / "wandb_id").read_text() == "abc123"
     fake.util.generate_id = staticmethod(lambda: "other")
-    Logger(tmp_path, outputs=("jsonl", "wandb"))
-    assert fake.calls[-1][1]["id"] == "abc123"  # a resumed run continues the same W&B run
+    Logger(tmp_path, outputs=("jsonl", "wandb")).log(6, {"x": 2.0})
+    assert fake.calls[-2][1]["id"] == "abc123"  # a resumed run continues the same W&B run
 
 
 def test_an_unknown_output_or_a_missing_wandb_is_a_config_error(tmp_path, monkeypatch):
