@@ -267,6 +267,12 @@ def learner_bound_rate(train_every: int, envs: int, train_steps: int, update_s: 
     return train_every / (train_steps * update_s + train_every / envs * policy_s)
 
 
+def peak_resident_gib() -> float:
+    """This process's peak resident memory in GiB (getrusage counts kilobytes on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2 ** (30 if sys.platform == "darwin" else 20)
+
+
 def time_calls(fn: Callable[[], Any], steps: int, seconds: float, sync: Callable[[], None],
                between: Callable[[], Any] | None = None) -> tuple[list[float], float]:
     """Runs `fn` `steps` times or until its calls have taken `seconds` (at least once); `between`,
@@ -423,8 +429,8 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     peak["step_samples"] = step_peaks
     peak["step_median"] = float(np.median(step_peaks))
     load_after = os.getloadavg()
-    # Linux reports kilobytes. Read before the memory-counted update: the profiler's records take memory too.
-    max_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    # Read before the memory-counted update: the profiler's records take memory too.
+    max_rss_gb = peak_resident_gib()
     held = held_tensor_bytes(agent)
     _, growth = peak_tensor_growth(lambda: agent.update(batch), device)
     achieved = flops["total"] / train["s_per_call"] / 1e9

@@ -261,3 +261,15 @@ def test_compare_tells_a_revision_against_itself_apart():
     compare = _benchmark_script("compare")
     assert compare.unique_names(["abc1234", "abc1234"]) == ["abc1234 #1", "abc1234 #2"]
     assert compare.unique_names(["abc1234", "abc1234 threads=2"]) == ["abc1234", "abc1234 threads=2"]
+
+
+def test_peak_resident_memory_is_in_gib_on_either_system(monkeypatch):
+    import resource
+    import sys
+    usage = type("Usage", (), {"ru_maxrss": 3 * 2 ** 20})  # 3 GiB in Linux's kilobytes
+    monkeypatch.setattr(resource, "getrusage", lambda who: usage)
+    monkeypatch.setattr(sys, "platform", "linux")
+    assert bench.peak_resident_gib() == 3
+    usage.ru_maxrss = 3 * 2 ** 30  # macOS counts bytes
+    monkeypatch.setattr(sys, "platform", "darwin")
+    assert bench.peak_resident_gib() == 3
