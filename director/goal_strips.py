@@ -55,6 +55,11 @@ def goal_strip(frames: np.ndarray, height: int, width: int, rollout_frames: int 
     times, the last one at T − 1. The start and goal rows are taken from frame 0.
     """
     steps, rows, cols, _ = frames.shape
+    # Videos are written with even sides (write_mp4 pads an odd one by a pixel): that pixel is cut off again.
+    if rows == 3 * height + 1 and rows % 2 == 0:
+        frames, rows = frames[:, :-1], rows - 1
+    if cols % width == 1 and cols % 2 == 0:
+        frames, cols = frames[:, :, :-1], cols - 1
     if rows != 3 * height or cols % width:
         raise ValueError(f"goal video frames are {rows}x{cols}; expected 3 rows of {height} pixels "
                          f"(start, goal, rollout) and a width that is a multiple of {width}")

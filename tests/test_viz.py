@@ -101,6 +101,14 @@ def synthetic_goal_video(steps=5, size=16, samples=2, offset=0):
     return frames
 
 
+def test_goal_strip_of_an_odd_frame_size_cuts_the_video_padding_off():
+    frames = synthetic_goal_video(size=15, samples=1)  # 45 x 15: written to mp4 as 46 x 16
+    padded = np.pad(frames, ((0, 0), (0, 1), (0, 1), (0, 0)))
+    np.testing.assert_array_equal(goal_strip(padded, height=15, width=15), goal_strip(frames, height=15, width=15))
+    with pytest.raises(ValueError, match="expected 3 rows of 15 pixels"):
+        goal_strip(np.pad(frames, ((0, 0), (0, 3), (0, 0), (0, 0))), height=15, width=15)
+
+
 def test_goal_strip_lays_out_start_goal_and_rollout_per_sample():
     strip = goal_strip(synthetic_goal_video(), height=16, width=16, rollout_frames=2)
     assert strip.shape == (32, 64, 3)  # 2 samples x [start | goal | rollout t=2 | rollout t=4]
