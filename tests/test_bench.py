@@ -1,15 +1,14 @@
 """Tests for director/bench.py: the synthetic batch, the FLOP accounting and the command's JSON."""
 
 import functools
-import importlib.util
 import json
-import pathlib
 import time
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from scripts import load_script
 from torch import nn
 
 from director import bench, cli, hardware
@@ -232,18 +231,9 @@ def test_time_calls_runs_between_outside_the_timing():
     assert len(durations) == 4
 
 
-def _benchmark_script(name):
-    """A script of benchmarks/ as a module (the folder is not a package)."""
-    path = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_env_speed_builds_each_task_with_the_options_its_maker_takes():
     # benchmarks/env_speed.py gives every env 64x64 frames and a seed; Pin Pad's maker takes no seed.
-    env_speed = _benchmark_script("env_speed")
+    env_speed = load_script("benchmarks/env_speed.py")
     env = env_speed.make("pinpad_five", {}, seed=3)
     obs, _ = env.reset(seed=3)
     assert obs["image"].shape == (64, 64, 3)
@@ -258,7 +248,7 @@ def test_the_learner_bound_counts_every_update_of_a_train_step():
 
 
 def test_compare_tells_a_revision_against_itself_apart():
-    compare = _benchmark_script("compare")
+    compare = load_script("benchmarks/compare.py")
     assert compare.unique_names(["abc1234", "abc1234"]) == ["abc1234 #1", "abc1234 #2"]
     assert compare.unique_names(["abc1234", "abc1234 threads=2"]) == ["abc1234", "abc1234 threads=2"]
 

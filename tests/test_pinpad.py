@@ -6,6 +6,7 @@ import warnings
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from scripts import load_script
 
 from director.envs import EnvError, make_env
 from director.envs.pinpad import LAYOUTS, PinPad, make
@@ -327,13 +328,7 @@ def test_registry_builds_pinpad_with_a_time_limit():
 
 
 def _results_script(name):
-    import importlib.util
-    import pathlib
-    path = pathlib.Path(__file__).parents[1] / "docs" / "results" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"docs/results/{name}.py")
 
 
 def test_the_results_script_scores_only_the_last_full_length_episodes():
