@@ -33,7 +33,7 @@ def test_an_env_failure_stops_with_a_checkpoint_once_training_began():
     def broken():
         raise EnvFailed("env 1 failed 3 times")
 
-    with pytest.raises(EnvFailed, match="env 1 failed 3 times; stopped at step 7 while prefilling, before the first"):
+    with pytest.raises(EnvFailed, match="env 1 failed 3 times; stopped at step 7 while prefilling, which no"):
         lockstep.collect(7, broken)
     saved = []
     lockstep.begin(together=True, save=lambda: saved.append(1) or "ckpt_9")
