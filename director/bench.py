@@ -525,7 +525,7 @@ def format_table(r: dict[str, Any]) -> str:
         *[(f"    {name}", _gflop(v)) for name, v in f["forward"].items()],
         ("    backward + rest", _gflop(f["backward_and_outside"])),
         ("matmul peak", f"{peak['size']}x{peak['size']} on {m['threads']} thread(s): {peak_text}"),
-        ("learner bound", f"{r['env_steps_per_s_learner_bound']:.1f} env steps/s ({s.get('train_steps', 1)} "
+        ("learner bound", f"{r['env_steps_per_s_learner_bound']:.1f} env steps/s ({s['train_steps']} "
                           f"update(s) every {s['train_every']} env steps, {s['envs']} envs, the policy timed at "
                           f"batch {POLICY_BATCH}; env time excluded)"),
     ]

@@ -101,20 +101,16 @@ def append_bytes(path: str | pathlib.Path, data: bytes) -> None:
 
 def sync_file(path: str | pathlib.Path | None) -> None:
     """Waits until what was appended to `path` is on the disk (fsync); a path that is None or absent is skipped."""
-    if path is None:
+    if path is None or not os.path.exists(path):
         return
     try:
         fd = os.open(path, os.O_RDONLY)
-    except FileNotFoundError:
-        return
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
     except OSError as error:
         raise StorageError(error.errno, f"cannot sync {path}: {_reason(error)}") from error
-    try:
-        os.fsync(fd)
-    except OSError as error:
-        raise StorageError(error.errno, f"cannot sync {path}: {_reason(error)}") from error
-    finally:
-        os.close(fd)
 
 
 def check_writable(directory: str | pathlib.Path) -> None:

@@ -94,12 +94,16 @@ class Trainer:
             with ProgressBar(self.settings.steps, self.step, show) as self.progress:
                 self._eval_prefill()
                 self._rate.restart(self.step)  # env steps per second of the counted steps from here on
-                if not resumed or self.step < self.settings.train_fill or not self._replays_ready():
+                if not (resumed and self._prefilled()):
                     self._prefill()
                 self._train()
             if self.step > self.logged_step:  # a resumed run that was already done logs nothing twice
                 self._log(report=True)
             self.checkpoint.save_and_flush()
+
+    def _prefilled(self) -> bool:
+        """Whether the train replay holds `train_fill` steps and every rank's replay an episode."""
+        return self.step >= self.settings.train_fill and self._replays_ready()
 
     def _replays_ready(self) -> bool:
         """Whether every rank's replay holds an episode to sample from."""
@@ -128,12 +132,12 @@ class Trainer:
     def _prefill(self) -> None:
         """Random actions into the train replay up to `train_fill` steps and an episode; then `pretrain` updates."""
         s = self.settings
-        if self.step < s.train_fill or not self._replays_ready():
+        if not self._prefilled():
             print(f"[train] prefilling the replay with the random agent ({s.train_fill:,} steps)")
             self._fresh_streams(1, self.replay)
             self._run(Phase("prefill", self.random_agent, self._record + [self._lengths.add],
                             self._periodic + [self._lengths.check],
-                            lambda: self.step >= s.steps or (self.step >= s.train_fill and self._replays_ready())))
+                            lambda: self.step >= s.steps or self._prefilled()))
         if self.step < s.train_fill:  # `--steps` ended the prefill; the same run with more steps goes on with it
             return
         for _ in range(s.pretrain if self._replays_ready() else 0):
