@@ -4,7 +4,10 @@ The driver calls `add(transition, worker)` once per env per step. Each worker ha
 ongoing buffer of transitions that is cleared on `is_first`; when `is_last` arrives the
 complete episode is stacked once into contiguous `[L, ...]` arrays and inserted. Nothing
 from an unfinished episode can be sampled; a run that stops ends them (`end_unfinished`), so
-that their steps are kept. Episodes shorter than the chunk length are dropped (and counted).
+that their steps are kept. Each checkpoint also writes them as they stand (`save_unfinished`),
+so that a run killed without warning (SIGKILL, the OOM killer, a lost machine) keeps the steps
+its checkpoint counts: `load()` ends them as `end_unfinished` would have. Episodes shorter than
+the chunk length are dropped (and counted).
 
 An episode with a NaN or inf in any float value is dropped (counted, with a warning naming the
 key), so no batch ever holds one.
@@ -15,7 +18,8 @@ first out, whole, and the newest episode is always kept even if it alone exceeds
 Disk: with a `directory`, every kept episode is also written once as a compressed
 `<UTC timestamp>-<uuid hex>-<length>.npz`. Evicting an episode from memory does NOT delete
 its file: the folder is the run's full dataset. `load()` refills memory from the newest
-files on restart.
+files on restart. Worker k's unfinished episode, as the newest checkpoint saw it, lies in
+`unfinished/worker<k>.npz` until the episode ends (or `load()` ends it).
 
 `sample(B)` returns a batch-major dict `{key: [B, T, ...]}` with T = chunk: the episode is
 chosen uniformly over episodes (not weighted by length), the start index uniformly over
@@ -42,6 +46,7 @@ log = logging.getLogger(__name__)
 
 # `<length>` at the end of an episode file name: `...-<length>.npz`.
 _FILE_LENGTH = re.compile(r"-(\d+)\.npz$")
+UNFINISHED = "unfinished"  # the subfolder of the episodes in progress at the newest checkpoint
 
 Signature = dict[str, tuple[tuple[int, ...], np.dtype]]  # key -> (shape of one step, dtype)
 
@@ -80,6 +85,7 @@ class Replay:
         self.evicted = 0
         self.corrupt_files = 0
         self.nonfinite_dropped = 0
+        self.recovered_steps = 0  # steps of unfinished episodes that `load()` ended and kept
 
     # ------------------------------------------------------------------ inserting
 
@@ -106,6 +112,7 @@ class Replay:
         buffer.append(step)
         if bool(step["is_last"]):
             self.add_episode(self._take_ongoing(worker), what=f"the episode of worker {worker}")
+            self._forget_unfinished(worker)  # after the whole episode is written: a crash between keeps both
 
     def _take_ongoing(self, worker: int) -> dict[str, np.ndarray]:
         """Worker's ongoing buffer, removed, as one episode of contiguous `[L, ...]` arrays."""
@@ -128,7 +135,59 @@ class Replay:
             episode["is_last"][-1] = True
             if self.add_episode(episode, what=f"the unfinished episode of worker {worker}"):
                 kept += len(episode["is_last"])
+            self._forget_unfinished(worker)
         return kept
+
+    def save_unfinished(self) -> int:
+        """Writes every worker's unfinished episode as it stands to `unfinished/worker<k>.npz` (replacing the
+        one an earlier checkpoint wrote); returns the steps written. Without a `directory`: nothing.
+
+        The episodes stay in progress here; only a `load()` after a crash ends them. One shorter than the chunk
+        is not written (it could not be kept), and its worker's older file, if any, is removed.
+        """
+        if self.directory is None:
+            return 0
+        written = 0
+        for worker, buffer in sorted(self._ongoing.items()):
+            if len(buffer) < self.chunk:
+                self._forget_unfinished(worker)
+                continue
+            episode = {key: np.stack([step[key] for step in buffer]) for key in buffer[0]}
+            atomic_write_bytes(self._unfinished_path(worker), _compressed(episode))
+            written += len(buffer)
+        return written
+
+    def _unfinished_path(self, worker: int) -> pathlib.Path:
+        return self.directory / UNFINISHED / f"worker{worker}.npz"
+
+    def _forget_unfinished(self, worker: int) -> None:
+        if self.directory is not None:
+            self._unfinished_path(worker).unlink(missing_ok=True)
+
+    def _end_saved_unfinished(self) -> None:
+        """Ends the unfinished episodes a checkpoint wrote before the run died (`save_unfinished`): each becomes
+        an episode file ended at its newest step, newer than every other, as `end_unfinished` would have
+        written it; then its `unfinished/` file is removed. An unreadable one is skipped with a warning."""
+        folder = self.directory / UNFINISHED
+        if not folder.is_dir():
+            return
+        for path in sorted(folder.glob("worker*.npz")):
+            try:
+                with np.load(path, allow_pickle=False) as file:
+                    episode = {key: file[key] for key in file.files}
+                length = _episode_length(episode)
+            except Exception as error:  # numpy/zipfile/zlib raise many types for a damaged file
+                self.corrupt_files += 1
+                message = f"replay skipped the unreadable unfinished episode {path}: {type(error).__name__}: {error}"
+                log.warning(message)
+                warnings.warn(message, RuntimeWarning, stacklevel=3)
+                path.unlink(missing_ok=True)
+                continue
+            episode["is_last"][-1] = True
+            if length >= self.chunk and not nonfinite_keys(episode):
+                self._write(episode, length)  # load() below checks it as any other file
+                self.recovered_steps += length
+            path.unlink()
 
     def add_episode(self, episode: dict[str, np.ndarray], what: str = "an episode") -> bool:
         """Inserts a complete episode of `[L, ...]` arrays; drops it if L < chunk or a value is not finite.
@@ -210,10 +269,8 @@ class Replay:
     # ------------------------------------------------------------------ disk
 
     def _write(self, episode: dict[str, np.ndarray], length: int) -> None:
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, **episode)
         name = f"{self._timestamp()}-{uuid.uuid4().hex}-{length}.npz"
-        atomic_write_bytes(self.directory / name, buffer.getvalue())
+        atomic_write_bytes(self.directory / name, _compressed(episode))
 
     def _timestamp(self) -> str:
         """UTC time with microseconds, strictly increasing within this process (so names sort by age)."""
@@ -231,11 +288,14 @@ class Replay:
         truncated, mismatching or non-finite files, and files whose contents do not
         match the length in their name, are skipped with a warning and counted in
         `corrupt_files`; `.tmp` leftovers of interrupted writes are ignored. Loaded episodes are not re-written.
+        First, the unfinished episodes the newest checkpoint wrote (`save_unfinished`) are ended and written
+        as episode files (their steps counted in `recovered_steps`).
         """
         if self._episodes or self._ongoing:
             raise RuntimeError("Replay.load() fills an empty replay; call it before adding transitions")
         if self.directory is None or not self.directory.is_dir():
             return 0, 0
+        self._end_saved_unfinished()
         paths = sorted((p for p in self.directory.glob("*.npz") if not p.name.startswith(".")),
                        key=lambda p: p.name, reverse=True)
         loaded: list[tuple[dict[str, np.ndarray], int]] = []
@@ -299,6 +359,12 @@ class Replay:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"replay state must be a dict {{'rng': <numpy PCG64 state>}} from "
                              f"Replay.state_dict(); got {state!r:.200} ({error})") from None
+
+
+def _compressed(episode: dict[str, np.ndarray]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **episode)
+    return buffer.getvalue()
 
 
 def _stored_value(value, copy: bool) -> np.ndarray:

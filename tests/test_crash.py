@@ -234,6 +234,42 @@ def test_sigkill_at_a_random_point_after_a_checkpoint_then_resume(tmp_path):
     assert before <= {p.name for p in (logdir / "replay").glob("[!.]*.npz")}, context
 
 
+def test_a_resume_after_sigkill_keeps_the_unfinished_episodes_the_checkpoint_counts(tmp_path):
+    # Two envs with 400-step episodes: the prefill ends with the first two (802 steps), and every checkpoint
+    # after it falls inside the next two, which only the checkpoint's own copy of them (replay/unfinished) holds.
+    logdir = tmp_path / "run"
+    command = [sys.executable, "-m", "director.cli", "train", "--configs", "pinpad", "debug",
+               "--agent", "random", "--task", "pinpad_three", "--env.length", "400", "--replay.size", "100000",
+               "--device", "cpu", "--threads", "1", "--logdir", str(logdir), "--train.save_every", "100"]
+    with open(tmp_path / "first.log", "w") as out:
+        process = subprocess.Popen(command + ["--steps", "1000000"], stdout=out, stderr=subprocess.STDOUT,
+                                   cwd=tmp_path)
+        try:
+            deadline = time.monotonic() + 240
+            # The prefill's end writes one at 804; the next, at 900, has 48 steps of each env's episode.
+            while not any(int(p.stem[5:]) >= 900 for p in (logdir / "checkpoints").glob("ckpt_*.pt")):
+                assert process.poll() is None, (tmp_path / "first.log").read_text()
+                assert time.monotonic() < deadline, "no checkpoint appeared"
+                time.sleep(0.02)
+        finally:
+            process.send_signal(signal.SIGKILL)
+            process.wait()
+    _, checkpoint_steps = check_logdir(logdir, allow_cut_last_line=True)
+    last = max(checkpoint_steps)
+    assert 900 <= last < 1602, last  # inside the second episodes
+    assert list((logdir / "replay" / "unfinished").glob("worker*.npz"))
+
+    result = subprocess.run(command + ["--steps", str(last)], capture_output=True, text=True, cwd=tmp_path,
+                            timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    held = next(line for line in result.stdout.splitlines() if "replay holds" in line)
+    episodes, steps = (int(word.replace(",", "")) for word in held.split()[3:6:2])
+    recovered = int(held.split("(")[1].split()[0].replace(",", ""))
+    assert episodes == 4 and steps >= last and recovered == steps - 802, held  # nothing the checkpoint counts lost
+    assert not list((logdir / "replay" / "unfinished").glob("*.npz"))  # ended into episode files
+    lengths = sorted(int(p.name.rsplit("-", 1)[1][:-4]) for p in (logdir / "replay").glob("[!.]*.npz"))
+    assert lengths[-2:] == [401, 401] and sum(lengths[:2]) == recovered, lengths
+
 def test_ctrl_c_saves_a_checkpoint_at_the_current_step_and_exits_cleanly(tmp_path):
     logdir = tmp_path / "run"
     command = [sys.executable, "-m", "director.cli", "train", "--configs", "pinpad", "debug",

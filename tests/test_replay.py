@@ -120,6 +120,52 @@ def test_end_unfinished_keeps_each_workers_steps_as_an_episode_ended_at_its_newe
     np.testing.assert_array_equal(replay._episodes[1]["reward"], long["reward"][9:])
 
 
+def test_unfinished_episodes_saved_at_a_checkpoint_are_ended_by_the_next_load(tmp_path):
+    replay = Replay(tmp_path, capacity=10_000, chunk=4, seed=0)
+    first, second, short = make_episode(30, tag=1), make_episode(30, tag=2), make_episode(30, tag=3)
+    for t, (a, b, c) in enumerate(zip(transitions(first), transitions(second), transitions(short))):
+        if t < 9:
+            replay.add(a, worker=0)
+        if t < 20:
+            replay.add(b, worker=1)
+        if t < 3:  # shorter than the chunk: not written
+            replay.add(c, worker=2)
+        if t == 6:
+            assert replay.save_unfinished() == 7 + 7  # an earlier checkpoint's copy, replaced below
+    assert replay.save_unfinished() == 9 + 20
+    assert replay.episodes == 0  # still in progress here
+    unfinished = tmp_path / "unfinished"
+    assert sorted(p.name for p in unfinished.iterdir()) == ["worker0.npz", "worker1.npz"]
+    for step in list(transitions(second))[20:]:  # worker 1's episode ends: its unfinished copy goes
+        replay.add(step, worker=1)
+    assert sorted(p.name for p in unfinished.iterdir()) == ["worker0.npz"]
+
+    # The run dies here; the next load ends worker 0's episode at its newest saved step, as the newest episode.
+    reloaded = Replay(tmp_path, capacity=10_000, chunk=4)
+    assert reloaded.load() == (2, 39) and reloaded.recovered_steps == 9
+    assert not list(unfinished.iterdir())
+    older, ended = reloaded._episodes
+    np.testing.assert_array_equal(older["reward"], second["reward"])
+    np.testing.assert_array_equal(ended["reward"], first["reward"][:9])
+    np.testing.assert_array_equal(ended["is_last"], np.arange(9) == 8)
+    assert not ended["is_terminal"].any()
+    assert Replay(tmp_path, capacity=10_000, chunk=4).load() == (2, 39)  # ended once, not again
+
+    # A stop that ends the episodes itself leaves no unfinished copy behind.
+    replay.end_unfinished()
+    assert not list(unfinished.iterdir())
+    assert Replay(None, capacity=100, chunk=4).save_unfinished() == 0  # no directory: nothing written
+
+
+def test_a_damaged_unfinished_episode_is_skipped_with_a_warning(tmp_path):
+    (tmp_path / "unfinished").mkdir()
+    (tmp_path / "unfinished" / "worker0.npz").write_bytes(b"cut short")
+    Replay(tmp_path, capacity=100, chunk=4).add_episode(make_episode(10, tag=1))
+    reader = Replay(tmp_path, capacity=100, chunk=4)
+    with pytest.warns(RuntimeWarning, match="unreadable unfinished episode"):
+        assert reader.load() == (1, 10)
+    assert reader.stats()["corrupt_files"] == 1 and not (tmp_path / "unfinished" / "worker0.npz").exists()
+
 def test_log_keys_are_not_stored_and_episode_stacked_once():
     replay = Replay(None, capacity=10_000, chunk=4)
     episode = make_episode(6, tag=4)

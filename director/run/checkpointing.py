@@ -46,7 +46,12 @@ class RunCheckpoints:
         return checkpoint_state(self.state)
 
     def save(self) -> pathlib.Path:
-        """Writes a checkpoint (the lead, with every rank's own parts); returns its path on every rank."""
+        """Writes a checkpoint (the lead, with every rank's own parts); returns its path on every rank.
+
+        Each rank first writes its envs' unfinished episodes as they stand (Replay.save_unfinished), so that
+        a resume after a kill without warning still has every step the checkpoint counts.
+        """
+        self.trainer.replay.save_unfinished()
         state = self.state_dict()
 
         def write() -> pathlib.Path:
@@ -95,9 +100,12 @@ class RunCheckpoints:
                       + (f" ({dropped} metric records after it dropped)" if dropped else ""))
             elif dropped:
                 print(f"[train] no checkpoint; dropped {dropped} metric records of an earlier attempt")
-        episodes, steps = map(sum, zip(*distributed.all_gather((t.replay.episodes, t.replay.steps))))
+        counts = distributed.all_gather((t.replay.episodes, t.replay.steps, t.replay.recovered_steps))
+        episodes, steps, recovered = map(sum, zip(*counts))
         print(f"[train] replay holds {episodes} episodes, {steps:,} steps"
-              + (f" in {world.size} shards" if world.size > 1 else ""))
+              + (f" in {world.size} shards" if world.size > 1 else "")
+              + (f" ({recovered:,} of them from the envs' unfinished episodes at the checkpoint, ended there)"
+                 if recovered else ""))
         return resumed
 
     def continue_from(self) -> str:
