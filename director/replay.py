@@ -346,19 +346,29 @@ class Replay:
 
     def stats(self) -> dict[str, int]:
         return {"replay_steps": self.steps, "replay_episodes": self.episodes,
-                "dropped_short": self.dropped_short, "evicted": self.evicted,
-                "corrupt_files": self.corrupt_files, "nonfinite_dropped": self.nonfinite_dropped}
+                **{name: getattr(self, name) for name in _COUNTS}}
 
     def state_dict(self) -> dict:
-        """The sampling RNG state (plain dicts and ints; fits `torch.load(weights_only=True)`)."""
-        return {"rng": self._rng.bit_generator.state}
+        """The sampling RNG state and the counts of `stats` (plain dicts and ints; fits
+        `torch.load(weights_only=True)`)."""
+        return {"rng": self._rng.bit_generator.state, "counts": {name: getattr(self, name) for name in _COUNTS}}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restores the RNG, and adds the saved counts to this process's own, so that they count over the whole
+        run (a file that each `load()` skips is counted by each). A state without counts (older checkpoints)
+        adds none."""
         try:
             self._rng.bit_generator.state = state["rng"]
-        except (KeyError, TypeError, ValueError) as error:
-            raise ValueError(f"replay state must be a dict {{'rng': <numpy PCG64 state>}} from "
+            counts = {name: int(state.get("counts", {}).get(name, 0)) for name in _COUNTS}
+        except (AttributeError, KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"replay state must be a dict {{'rng': <numpy PCG64 state>, 'counts': {{...}}}} from "
                              f"Replay.state_dict(); got {state!r:.200} ({error})") from None
+        for name, count in counts.items():
+            setattr(self, name, getattr(self, name) + count)
+
+
+# What `stats` counts and a checkpoint keeps: episodes dropped as short or non-finite, evicted, files skipped.
+_COUNTS = ("dropped_short", "evicted", "corrupt_files", "nonfinite_dropped")
 
 
 def _compressed(episode: dict[str, np.ndarray]) -> bytes:

@@ -320,6 +320,23 @@ def test_state_dict_round_trip_gives_identical_next_samples(tmp_path):
         restored.load_state_dict({"wrong": 1})
 
 
+def test_the_counts_continue_over_a_resume_and_older_states_add_none(tmp_path):
+    source = Replay(None, capacity=25, chunk=4)
+    for tag in range(1, 4):
+        source.add_episode(make_episode(10, tag))  # the third evicts the first
+    source.add_episode(make_episode(3, tag=9))     # short
+    assert (source.evicted, source.dropped_short) == (1, 1)
+    checkpoint.save(tmp_path / "state.pt", {"replay": source.state_dict()})
+    restored = Replay(None, capacity=25, chunk=4)
+    restored.add_episode(make_episode(2, tag=8))   # this process's own count before the restore
+    restored.load_state_dict(checkpoint.load(tmp_path / "state.pt")["replay"])
+    assert restored.stats() | {"replay_steps": 0} == {"replay_steps": 0, "replay_episodes": 0, "dropped_short": 2,
+                                                      "evicted": 1, "corrupt_files": 0, "nonfinite_dropped": 0}
+    older = Replay(None, capacity=25, chunk=4)
+    older.load_state_dict({"rng": source.state_dict()["rng"]})
+    assert older.stats()["evicted"] == 0
+
+
 def test_sample_fills_given_output_arrays():
     def filled():
         replay = Replay(None, capacity=1000, chunk=4, seed=2)
