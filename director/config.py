@@ -125,8 +125,8 @@ def coerce(key: str, value: Any, default: Any) -> Any:
     if isinstance(default, bool):
         if isinstance(value, bool):
             return value
-        if isinstance(value, str) and value.lower() in ("true", "false"):
-            return value.lower() == "true"
+        if isinstance(value, str) and value.lower() in _BOOL_WORDS:
+            return _BOOL_WORDS[value.lower()]
         fail()
     if isinstance(default, int):
         if isinstance(value, bool):
@@ -136,6 +136,10 @@ def coerce(key: str, value: Any, default: Any) -> Any:
         if isinstance(value, float) and value.is_integer():
             return int(value)  # 1e6 written as a float
         if isinstance(value, str):
+            try:
+                return int(value)  # decimal, also with a leading 0 ('010' is 10)
+            except ValueError:
+                pass
             try:
                 number = float(value)
             except ValueError:
@@ -159,12 +163,35 @@ def coerce(key: str, value: Any, default: Any) -> Any:
             return str(value)  # e.g. `--precision 32` where the default is str
         fail()
     if isinstance(default, list):
+        if isinstance(value, str) and value.startswith("[") and value.endswith("]"):
+            value = _flow_list(value)  # one command-line token such as '[64, 64]'
         if not isinstance(value, (list, tuple)):
             value = [value]
         if default:
             return [coerce(f"{key}[{i}]", item, default[0]) for i, item in enumerate(value)]
         return list(value)
     raise ConfigError(f"config key '{key}' has an unsupported default {default!r}")
+
+
+# How a command-line word reads for a bool key (YAML 1.1's words).
+_BOOL_WORDS = {"true": True, "false": False, "yes": True, "no": False, "on": True, "off": False}
+
+
+def _flow_list(text: str) -> Any:
+    """'[64, 64]' -> [64, 64]; text that is no YAML list stays as it is."""
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+    return value if isinstance(value, list) else text
+
+
+def _is_value(key: str, value: Any, expected: Any) -> bool:
+    """Whether `value` (perhaps a command-line word) is `expected` once read as `expected`'s type."""
+    try:
+        return coerce(key, value, expected) == expected
+    except ConfigError:
+        return False
 
 
 def upgrade(key: str, value: Any, renamed: set[str], source: str) -> list[str]:
@@ -178,7 +205,7 @@ def upgrade(key: str, value: Any, renamed: set[str], source: str) -> list[str]:
             return [name + key[len(old):] for name in new]
     if key in REMOVED:
         only, why = REMOVED[key]
-        if value != only:
+        if not _is_value(key, value, only):
             raise ConfigError(f"{source}: config key '{key}' was removed ({why}); got {value!r}")
         return []
     return [key]
@@ -346,6 +373,7 @@ def check_values(config: Config) -> None:
     need(re.fullmatch(r"auto|cpu|cuda(:\d+)?", config.device) is not None, "device", "auto, cpu, cuda, cuda:N")
     need(config.env.parallel in ("auto", "process", "none"), "env.parallel", "auto, process, none")
     need(config.env.amount >= 1, "env.amount", "an integer >= 1")
+    need(len(config.env.size) == 2, "env.size", "two integers, the image's height and width (--env.size 64 64)")
     need(config.batch_size >= 1, "batch_size", "an integer >= 1")
     need(config.replay.chunk >= 2, "replay.chunk", "an integer >= 2")
     need(config.transform_rewards in REWARD_TRANSFORMS, "transform_rewards", ", ".join(REWARD_TRANSFORMS))
@@ -422,21 +450,16 @@ def check_ranges(config: Config) -> None:
         raise ConfigError(f"config value {key}={value!r} is out of range; accepted: {kind} in {interval.text}")
 
 
-def parse_value(text: str) -> Any:
-    """Reads one command-line token as YAML (numbers, bools, lists)."""
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-
-
 def parse_overrides(argv: list[str], aliases: Mapping[str, str] | None = None
                     ) -> tuple[list[str], dict[str, Any]]:
     """`--configs a b --rssm.deter 512 --.*\\.units 64` -> (['a', 'b'], {...}).
 
     Each `--key` takes the tokens up to the next `--key`; several tokens form a
-    list. `aliases` maps short flags to config keys (e.g. steps -> train.steps).
-    A key given twice (also as an alias and as itself) is an error.
+    list. The tokens stay text: the key's default type reads them (`coerce`), so
+    a string value is kept exactly as typed (`--logdir 12:30`, `--encoder.mlp_keys
+    '[xy]'`) and a number is read as a number. `aliases` maps short flags to config
+    keys (e.g. steps -> train.steps). A key given twice (also as an alias and as
+    itself) is an error.
     """
     aliases = aliases or {}
     names: list[str] = []
@@ -461,9 +484,5 @@ def parse_overrides(argv: list[str], aliases: Mapping[str, str] | None = None
             continue
         if not tokens:
             raise ConfigError(f"--{key} needs a value")
-        parsed = [parse_value(t) for t in tokens]
-        value = parsed[0] if len(parsed) == 1 else parsed
-        if isinstance(value, str) and len(tokens) == 1:
-            value = tokens[0]  # keep strings exactly as typed (regexes, paths)
-        overrides[aliases.get(key, key)] = value
+        overrides[aliases.get(key, key)] = tokens[0] if len(tokens) == 1 else tokens
     return names, overrides

@@ -46,6 +46,24 @@ def test_overrides_dotted_and_regex():
     assert c.train.steps == 10000 and isinstance(c.train.steps, int)
 
 
+
+def test_command_line_words_are_read_by_the_keys_type_and_strings_stay_as_typed():
+    argv = ["--logdir", "12:30", "--encoder.mlp_keys", "[xy]", "--logger.wandb_project", "no",
+            "--task", "2024-01-01", "--batch_size", "010", "--env.size", "[32, 48]", "--slow_target", "off",
+            "--train.log_keys_video", "1.50", "--model_opt.lr", "1_000"]
+    c = cfg.build([], cfg.parse_overrides(argv)[1])
+    assert (c.logdir, c.encoder.mlp_keys, c.logger.wandb_project, c.task) == ("12:30", "[xy]", "no", "2024-01-01")
+    assert c.batch_size == 10 and c.env.size == [32, 48] and c.slow_target is False  # YAML 1.1: 8, ..., False
+    assert c.train.log_keys_video == ["1.50"] and c.model_opt.lr == 1000.0
+    with pytest.raises(cfg.ConfigError, match="train.expl_until' was removed"):
+        cfg.build([], cfg.parse_overrides(["--train.expl_until", "5"])[1])
+    assert cfg.build([], cfg.parse_overrides(["--train.expl_until", "0"])[1]) == cfg.defaults()  # its only value
+
+
+def test_an_image_size_of_one_number_is_refused_with_the_key_named():
+    with pytest.raises(cfg.ConfigError, match=r"env.size=\[32\].*two integers"):
+        cfg.check_values(cfg.build([], {"env.size": 32}))
+
 def test_type_errors():
     with pytest.raises(cfg.ConfigError, match="rssm.deter.*expects int"):
         cfg.build([], {"rssm.deter": "big"})

@@ -22,6 +22,8 @@ def test_parse_task_handles_underscored_domains_and_frequency():
     assert dmc.parse_task("dmc_walker_walk_100hz") == ("walker", "walk", 100.0)
     with pytest.raises(EnvError, match="known"):
         dmc.parse_task("dmc_walker_fly")
+    with pytest.raises(EnvError, match="at least 1 Hz"):
+        dmc.parse_task("dmc_walker_walk_0hz")
 
 
 def test_configure_headless_gl_prefers_egl_and_falls_back_to_osmesa(monkeypatch):
@@ -108,3 +110,29 @@ def test_frequency_suffix_sets_the_control_timestep():
     assert ends[-1] == (False, True) and not any(any(end) for end in ends[:-1])
     with pytest.raises(EnvError, match="Hz"):
         make_env("dmc_walker_walk_300hz")  # 1/300 s is no multiple of the 2.5 ms physics step
+
+
+@needs_dmc
+def test_an_observation_keeps_its_image_after_later_steps():
+    env = make_env("dmc_cartpole_swingup", seed=0)
+    first, _ = env.reset(seed=0)
+    image = first["image"].copy()
+    for _ in range(5):
+        later, *_ = env.step(np.ones(1, np.float32))
+    np.testing.assert_array_equal(first["image"], image)  # not the renderer's buffer, drawn over since
+    assert not np.array_equal(later["image"], image)
+    env.close()
+
+
+@needs_dmc
+def test_close_frees_the_render_context_and_the_process_exits_quietly(tmp_path):
+    script = ("import numpy as np\n"
+              "from director.envs import make_env\n"
+              "env = make_env('dmc_cartpole_swingup', seed=0)\n"
+              "env.reset(); env.step(np.zeros(1, np.float32))\n"
+              "env.close(); env.close()\n"
+              "print('contexts', env.unwrapped.dm_env.physics._contexts)\n")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                            cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert result.returncode == 0 and "contexts None" in result.stdout, result.stderr
+    assert "Exception ignored" not in result.stderr and "Traceback" not in result.stderr, result.stderr

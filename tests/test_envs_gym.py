@@ -142,6 +142,10 @@ def test_an_env_in_a_module_of_the_working_directory_builds_and_passes_check_env
         check_env(env)
     with pytest.raises(EnvError, match="no module 'nomodule' in the working directory"):
         make_env("gym:nomodule:Walk-v0")
+    # A module that is there but imports one that is not: the missing one is named.
+    (tmp_path / "needsmore.py").write_text("import some_missing_dependency_xyz\n")
+    with pytest.raises(EnvError, match="imports the module 'some_missing_dependency_xyz', which is not installed"):
+        make_env("gym:needsmore:Walk-v0")
 
 
 def test_the_adapter_converts_single_observations_and_actions_for_a_raw_env():

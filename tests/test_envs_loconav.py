@@ -38,6 +38,8 @@ def test_unknown_task_is_rejected():
     with pytest.raises(EnvError, match="known"):
         loconav.parse_task("loconav_ant_maze_q")
     assert loconav.parse_task("loconav_quadruped_maze_l_20hz") == ("quadruped", "maze_l", 20.0)
+    with pytest.raises(EnvError, match="at least 1 Hz"):
+        loconav.parse_task("loconav_ant_maze_m_0hz")
 
 
 needs_loconav = pytest.mark.skipif(
@@ -133,12 +135,13 @@ def test_again_respawns_after_the_goal():
 
 
 @needs_loconav
-def test_episode_length_is_60_seconds_of_control():
-    env = make_env("loconav_ant_maze_s_5hz", seed=0)  # 60 s at 5 Hz = 300 steps
+@pytest.mark.parametrize("hz", [5, 25])  # at 25 Hz the summed float time steps stay below 60 s after 1,500 steps
+def test_episode_length_is_60_seconds_of_control(hz):
+    env = make_env(f"loconav_ant_maze_s_{hz}hz", seed=0)
     inner = env.unwrapped
     inner._render = lambda: np.zeros((64, 64, 3), np.uint8)  # physics only, for speed
     env.reset()
-    ends = [env.step(np.zeros(8, np.float32))[2:4] for _ in range(300)]
+    ends = [env.step(np.zeros(8, np.float32))[2:4] for _ in range(60 * hz)]
     assert ends[-1] == (False, True) and not any(any(end) for end in ends[:-1])
     default = make_env("loconav_ant_maze_s", seed=0).unwrapped.dm_env
     assert default.control_timestep() == pytest.approx(0.02)  # 50 Hz: 3000 steps

@@ -112,6 +112,10 @@ class CameraRenderer:
             self._camera_physics = physics
         return self._camera.render()
 
+    def close(self) -> None:
+        """Drops the camera (and its scene), so that the physics can free its rendering context."""
+        self._camera, self._camera_physics = None, None
+
 
 def parse_task(task: str) -> tuple[str, str, float | None]:
     """'dmc_walker_walk_100hz' -> ('walker', 'walk', 100.0); the frequency is None without suffix."""
@@ -119,6 +123,8 @@ def parse_task(task: str) -> tuple[str, str, float | None]:
     if match:
         for domain, name in SUITE_TASKS:
             if match.group(1) == f"{domain}_{name}":
+                if match.group(2) is not None and int(match.group(2)) == 0:
+                    raise EnvError(f"Control Suite task '{task}': the control rate must be at least 1 Hz")
                 return domain, name, float(match.group(2)) if match.group(2) else None
     raise EnvError(f"unknown Control Suite task '{task}'; known: {', '.join(TASKS)} (optionally with _<f>hz)")
 

@@ -86,10 +86,24 @@ def make_raw(task: str) -> gym.Env:
         env = gym.make(env_id)
     except gym.error.Error as error:
         raise EnvError(f"cannot make Gymnasium env '{env_id}': {error}") from None
-    except ModuleNotFoundError:
-        raise EnvError(f"cannot make Gymnasium env '{env_id}': no module '{env_id.split(':')[0]}' in the working "
+    except ModuleNotFoundError as error:
+        module, missing = env_id.split(":")[0] if ":" in env_id else None, _missing_module(error)
+        if missing is not None and missing != module:  # the module is there; something it imports is not
+            raise EnvError(f"cannot make Gymnasium env '{env_id}': it imports the module '{missing}', which is "
+                           f"not installed") from error
+        raise EnvError(f"cannot make Gymnasium env '{env_id}': no module '{module or missing}' in the working "
                        f"directory {os.getcwd()} or on the Python path") from None
     return env
+
+
+def _missing_module(error: BaseException | None) -> str | None:
+    """The name of the module that could not be found: gymnasium raises its own ModuleNotFoundError (without
+    a name) from the import's."""
+    while error is not None:
+        if isinstance(error, ModuleNotFoundError) and error.name is not None:
+            return error.name
+        error = error.__cause__ or error.__context__
+    return None
 
 
 class SpacesOnly(gym.Env):

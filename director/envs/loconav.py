@@ -63,6 +63,8 @@ def parse_task(task: str) -> tuple[str, str, float]:
     match = re.fullmatch(r"loconav_({})_({})(?:_(\d+)hz)?".format("|".join(WALKERS), "|".join(ARENAS)), task)
     if not match:
         raise EnvError(f"unknown LocoNav task '{task}'; known: {', '.join(TASKS)} (optionally with _<f>hz)")
+    if match.group(3) is not None and int(match.group(3)) == 0:
+        raise EnvError(f"LocoNav task '{task}': the control rate must be at least 1 Hz")
     return match.group(1), match.group(2), float(match.group(3) or DEFAULT_HZ)
 
 
@@ -270,7 +272,9 @@ class LocoNav(DmEnvAdapter):
         self.walker.observables.egocentric_camera.enabled = False
         size = (int(size[0]), int(size[1]))
         fast_render_settings(self.arena.mjcf_model.visual, size)
-        env = composer.Environment(task, time_limit=EPISODE_SECONDS, random_state=seed,
+        # Composer ends an episode once the summed physics time reaches the limit; half a control step below
+        # 60 s makes that round(60 * hz) steps, whichever way the float sum of the time steps rounds.
+        env = composer.Environment(task, time_limit=EPISODE_SECONDS - 0.5 * control_timestep, random_state=seed,
                                    strip_singleton_obs_buffer_dim=True)
         camera = self.walker.egocentric_camera.full_identifier if camera in (-1, None) else int(camera)
         render = CameraRenderer(lambda: env.physics, size, camera)

@@ -243,10 +243,17 @@ class DmEnvAdapter(gym.Env):
         return self._last_image
 
     def close(self):
+        """Frees the physics' native data and rendering context (dm_control's own `close` does neither, and an
+        unfreed context raises in MuJoCo's exit hook), then closes the env. The env is not usable after it."""
+        getattr(self._render, "close", lambda: None)()
+        physics = getattr(self._env, "physics", None)
+        if physics is not None and hasattr(physics, "free"):
+            physics.free()
         self._env.close()
 
     def _observation(self, raw: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        self._last_image = np.asarray(self._render(), np.uint8)
+        # A copy: the renderer hands out a view of its one pixel buffer, which the next render overwrites.
+        self._last_image = np.array(self._render(), np.uint8)
         out = {"image": self._last_image}
         out.update({key: as_vector(raw[name]) for name, key in self._keys.items()})
         return out
