@@ -207,7 +207,8 @@ def test_an_agent_without_networks_fails_clearly(capsys, keep_threads):
 def test_options_are_split_from_config_overrides():
     presets, overrides, options = bench.parse_args(
         ["--configs", "pinpad", "small", "--steps", "3", "--rssm.deter", "128", "--json", "out/b.json"])
-    assert presets == ["pinpad", "small"] and overrides == {"rssm.deter": 128}
+    assert presets == ["pinpad", "small"] and overrides == {"rssm.deter": "128"}  # the word; the key's type reads it
+    assert cfg.build(presets, overrides).rssm.deter == 128
     assert options["steps"] == 3 and options["json"] == "out/b.json" and options["seconds"] == 60.0
     assert bench.parse_args(["--precision", "bf16"])[:2] == (["pinpad", "small"], {"precision": "bf16"})
     with pytest.raises(cfg.ConfigError, match="--steps"):
