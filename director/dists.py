@@ -60,8 +60,9 @@ def sample_onehot(probs: torch.Tensor) -> torch.Tensor:
     cost more than the rest of the sampling).
     """
     with torch.no_grad():
-        uniform = torch.rand(*probs.shape[:-1], 1, device=probs.device)
-        index = (probs.cumsum(-1) < uniform).sum(-1, keepdim=True).clamp(max=probs.shape[-1] - 1)
+        uniform = torch.rand(*probs.shape[:-1], 1, device=probs.device)  # in [0, 1)
+        # The first class whose cumulative probability exceeds u: `<=` so that u = 0 skips leading zeros.
+        index = (probs.cumsum(-1) <= uniform).sum(-1, keepdim=True).clamp(max=probs.shape[-1] - 1)
         return one_hot_at(index, probs)
 
 

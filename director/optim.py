@@ -162,7 +162,13 @@ class Optimizer:
         return {"adam": self.opt.state_dict(), "steps": self.steps, "skipped": self.skipped}
 
     def load_state_dict(self, state: dict) -> None:
-        """Loads `state_dict()`'s output; a checkpoint of `torch.optim.Adam` loads too (same moments)."""
+        """Loads `state_dict()`'s output: {'adam': a `torch.optim.Adam` state dict (the moments), 'steps': int,
+        'skipped': int}."""
+        missing = [key for key in ("adam", "steps", "skipped") if not isinstance(state, dict) or key not in state]
+        if missing:
+            given = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"optimizer '{self.name}': not a state of Optimizer.state_dict() (it lacks "
+                             f"{', '.join(map(repr, missing))}; got {given})")
         # torch keeps same-device tensors of `state` as they are: copy them, or this optimiser would
         # share (and see every in-place update of) another live optimiser's Adam moments.
         try:

@@ -169,3 +169,10 @@ def test_entropy_bounds():
     assert extreme.entropy().item() == pytest.approx(6 * h(0.03), rel=1e-5)
     with pytest.raises(ValueError, match="onehot or normal"):
         dists.entropy_bounds("mse", (3,))
+
+
+def test_sample_onehot_never_draws_a_class_of_probability_zero_at_the_ends_of_the_uniform(monkeypatch):
+    probs = torch.tensor([[0.0, 0.5, 0.5, 0.0]]).expand(3, 4)
+    ends = torch.tensor([[0.0], [0.5], [1.0 - 2.0 ** -24]])  # the least, a boundary, the greatest torch.rand gives
+    monkeypatch.setattr(torch, "rand", lambda *shape, device=None: ends)
+    assert dists.sample_onehot(probs).argmax(-1).tolist() == [1, 2, 2]

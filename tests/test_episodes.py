@@ -36,6 +36,24 @@ def test_episode_stats_values_on_a_hand_made_episode():
     assert "logs/sum_zero" not in out and "logs/max_gem" not in out  # always zero / not matched
 
 
+def test_a_log_value_counts_every_episode_from_its_first_nonzero_one_on_and_over_a_resume():
+    stats = EpisodeStats("^$", "^$", "^log_achievement_.*")
+    unlocked = [0, 1, 0, 0, 1]  # per episode; the first never unlocks it
+
+    def episode(stats, value):
+        out = {}
+        for t in range(3):
+            out = stats.add(_step(0.0, first=t == 0, last=t == 2, log_achievement_wood=value * (t == 1)), worker=0)
+        return out.get("logs/max_achievement_wood")
+
+    logged = [episode(stats, value) for value in unlocked[:3]]
+    restored = EpisodeStats("^$", "^$", "^log_achievement_.*")
+    restored.load_state_dict(stats.state_dict())
+    logged += [episode(restored, value) for value in unlocked[3:]]
+    assert logged == [None, 1.0, 0.0, 0.0, 1.0]  # the mean of the logged ones is the unlock rate since the first
+    assert EpisodeStats("^$", "^$", "^$").state_dict() == {}
+
+
 def test_task_metrics_come_from_the_env_registry():
     assert episode_metrics("pinpad_three") == []
     (score,) = episode_metrics("crafter_reward")
@@ -88,6 +106,16 @@ def test_video_of_env_0s_next_episode_with_the_policy_images_beside_the_frames()
     assert videos["episode/policy_image_with_goal"].shape == (3, 4, 8, 3)
     assert (videos["episode/policy_image_with_goal"][:, :, 4:] == 127).all()
     assert not recorder.recording(frame_obs(20, first=True))  # one episode per request
+
+
+def test_a_video_whose_episode_is_dropped_unfinished_records_the_next_episode_instead():
+    recorder = VideoRecorder(("image",))
+    recorder.wanted = True
+    for t, first in ((0, True), (1, False), (5, True), (6, False), (7, False)):  # t=5: env 0 restarted
+        assert recorder.recording(frame_obs(t, first=first))
+        videos = recorder.add(frame_obs(t, first=first, last=t == 7), {"action": np.zeros((2, 5))})
+    np.testing.assert_array_equal(videos["episode/policy_image"][:, 0, 0, 0], [5, 6, 7])
+    assert not recorder.recording(frame_obs(8, first=True))
 
 
 def test_a_video_due_or_half_recorded_at_a_stop_is_due_again_after_the_resume():

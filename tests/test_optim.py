@@ -233,6 +233,10 @@ def test_another_optimizers_state_fails_with_a_clear_message():
     other.step(other.params[0].sum() + other.params[1].sum())
     with pytest.raises(ValueError, match="optimizer 'critic': "):
         opt.load_state_dict(other.state_dict())  # another parameter layout
+    torch_adam = torch.optim.Adam(model.parameters())
+    with pytest.raises(ValueError, match=r"optimizer 'critic': not a state of Optimizer.state_dict\(\) \(it lacks "
+                                         r"'adam', 'steps', 'skipped'; got \['param_groups', 'state'\]\)"):
+        opt.load_state_dict(torch_adam.state_dict())  # a bare torch state: the wrapped form is needed
 
 
 def test_parameters_without_gradient_keep_their_moments_and_step_count():

@@ -25,7 +25,9 @@ class EpisodeStats:
 
     `episode/length` (steps − 1), `episode/score` (summed reward), `episode/reward_rate` (the
     fraction of steps whose reward is at least min + 0.1), and `logs/<sum|mean|max>_<name>` for
-    the `log_<name>` values whose key matches the sum/mean/max pattern (skipped while all zero).
+    the `log_<name>` values whose key matches the sum/mean/max pattern: from the first episode in
+    which the value is not zero on, for every episode after it too (so that its mean over episodes
+    is a rate, e.g. how often a Crafter achievement is unlocked, not 1 from the unlocking ones alone).
     `task_metrics` are callables `(logs: {name: values [T]}) -> metrics` with a state of their own.
     """
 
@@ -34,6 +36,7 @@ class EpisodeStats:
                          "max": re.compile(max_keys)}
         self.task_metrics = list(task_metrics)
         self.current: dict[int, dict[str, list]] = {}
+        self.nonzero: set[str] = set()  # the log names that were not zero in some episode
 
     def add(self, transition: dict, worker: int) -> dict[str, float] | None:
         """Adds env `worker`'s transition; returns the episode's metrics when it was the last one."""
@@ -55,18 +58,23 @@ class EpisodeStats:
                    "episode/reward_rate": float((rewards >= rewards.min() + 0.1).mean())}
         logs = {key[len("log_"):]: np.asarray(values) for key, values in episode.items() if key.startswith("log_")}
         for name, values in logs.items():
-            for kind, pattern in self.patterns.items():
-                if pattern.search(f"log_{name}") and values.any():
-                    metrics[f"logs/{kind}_{name}"] = float(getattr(values, kind)())
+            kinds = [kind for kind, pattern in self.patterns.items() if pattern.search(f"log_{name}")]
+            if kinds and values.any():
+                self.nonzero.add(name)
+            for kind in kinds if name in self.nonzero else ():
+                metrics[f"logs/{kind}_{name}"] = float(getattr(values, kind)())
         for task_metric in self.task_metrics:
             metrics.update(task_metric(logs))
         return metrics
 
     def state_dict(self) -> dict[str, Any]:
-        """The task metrics' state (the unfinished episodes are not kept: they never reach the replay)."""
-        return {key: value for metric in self.task_metrics for key, value in metric.state_dict().items()}
+        """The task metrics' state and the log names seen not zero (the unfinished episodes are not kept:
+        their statistics are never logged)."""
+        state = {key: value for metric in self.task_metrics for key, value in metric.state_dict().items()}
+        return {**state, "nonzero_logs": sorted(self.nonzero)} if self.nonzero else state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.nonzero = set(state.get("nonzero_logs", ()))  # older checkpoints: none seen yet
         for metric in self.task_metrics:
             metric.load_state_dict(state)
 
@@ -120,7 +128,9 @@ class VideoRecorder:
 
     def recording(self, obs: dict[str, np.ndarray]) -> bool:
         if obs["is_first"][0]:
-            self.frames = defaultdict(list) if self.wanted else None
+            # A start while recording: env 0's episode was dropped unfinished (a failed env, a non-finite
+            # observation), so the next one is recorded in its place.
+            self.frames = defaultdict(list) if self.wanted or self.frames is not None else None
             self.wanted = False
         return self.frames is not None
 
