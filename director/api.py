@@ -75,6 +75,14 @@ def load(logdir: str | pathlib.Path, checkpoint: str | pathlib.Path | None = Non
     return TrainedAgent(config, logdir, checkpoint, torch_device, env_fn)
 
 
+def reads_reward(config: cfg.Config) -> bool:
+    """Whether the agent of `config` encodes the reward with the observation (an `encoder.mlp_keys` that matches
+    `reward`, such as the `dmc_proprio` preset's `.*`; algorithm.md §1.2)."""
+    from director.world_model import select_keys
+    encoded = select_keys({"reward": ()}, config.encoder.cnn_keys, config.encoder.mlp_keys, (0,))[1]
+    return config.agent != "random" and "reward" in encoded
+
+
 class TrainedAgent:
     """A trained agent that acts on the observations of its env, one env at a time.
 
@@ -98,14 +106,23 @@ class TrainedAgent:
         self.checkpoint, state = load_weights(self.agent, logdir, checkpoint, device, set_aside=False)
         self.step = int(state.get("step", 0))
         self.repeat = int(config.env.repeat) if config.task.startswith(("gym:", "custom:")) else 1
+        self.reads_reward = reads_reward(config)
 
-    def act(self, obs: Any, state: Any = None, reward: float = 0.0, deterministic: bool = True) -> tuple[Any, Any]:
+    def act(self, obs: Any, state: Any = None, reward: float | None = None,
+            deterministic: bool = True) -> tuple[Any, Any]:
         """(action for the env, the agent's next state) for one observation of the env.
 
         Pass `state=None` at the first step of every episode and the returned state afterwards;
-        `reward` is the reward that came with `obs` (the default presets do not read it).
+        `reward` is the reward that came with `obs` (0 at an episode's first step). Only an agent whose
+        encoder reads the reward (`reads_reward`: its `encoder.mlp_keys` match `reward`, as `.*` of the
+        `dmc_proprio` preset does) needs it, and then after the first step it must be given.
         `deterministic` takes the policy's mode (as `director eval`); False samples (as in training).
         """
+        if reward is None:
+            if self.reads_reward and state is not None:
+                raise ValueError("this agent's encoder reads the reward (its encoder.mlp_keys match 'reward'): "
+                                 "pass the reward that came with obs, agent.act(obs, state, reward=reward)")
+            reward = 0.0
         observation = self._observation(obs)
         batch = {key: np.asarray(value)[None] for key, value in observation.items()}
         batch.update(reward=np.asarray([reward], np.float32), is_first=np.asarray([state is None]),

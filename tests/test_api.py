@@ -29,7 +29,7 @@ def test_train_writes_the_cli_files_and_load_acts_like_the_agents_policy(tmp_pat
     env = gym.make("CartPole-v1")
     obs, _ = env.reset(seed=0)
     action, state = agent.act(obs)  # a raw CartPole observation: float64 [4]
-    assert env.action_space.contains(action)
+    assert env.action_space.contains(action) and not agent.reads_reward
     # The same as the agent's own policy on the adapted batch (mode actions, a fresh episode).
     batch = {"vector": obs.astype(np.float32)[None], "reward": np.zeros(1, np.float32),
              "is_first": np.ones(1, bool), "is_last": np.zeros(1, bool), "is_terminal": np.zeros(1, bool)}
@@ -44,6 +44,19 @@ def test_train_writes_the_cli_files_and_load_acts_like_the_agents_policy(tmp_pat
     summary = agent.evaluate(episodes=2)
     assert len(summary["returns"]) == 2 and summary["mean"] == pytest.approx(np.mean(summary["returns"]))
     assert all(length >= 1 for length in summary["lengths"])
+    agent.reads_reward = True  # as an agent whose encoder reads the reward: after the first step it needs it
+    first_action, state = agent.act(obs)
+    with pytest.raises(ValueError, match="encoder reads the reward"):
+        agent.act(obs, state)
+    agent.act(obs, state, reward=1.0)
+
+
+def test_which_configs_encode_the_reward():
+    from director import config as cfg
+    from director.api import reads_reward
+    assert reads_reward(cfg.build(["dmc_proprio"]))
+    assert not reads_reward(cfg.build(["dmc_proprio"], {"agent": "random"}))
+    assert not reads_reward(cfg.build(["pinpad"])) and not reads_reward(cfg.build([]))  # `auto`: not the reward
 
 
 class Shuttle(gym.Env):
