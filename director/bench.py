@@ -2,10 +2,10 @@
 
 (One file for one command: the synthetic batch, the FLOP accounting, the timing and the table serve only it.)
 
-    director bench [--configs a b ...] [--agent director|dreamer] [--key value ...]
+    director bench [--configs a b ...] [--config FILE ...] [--agent director|dreamer] [--key value ...]
                    [--steps N] [--seconds S] [--warmup W] [--json FILE]
 
-Presets and `--key value` overrides are config values as for `director train`
+Presets, `--config` files and `--key value` overrides are config values as for `director train`
 (default presets `pinpad small`, so `--threads`, `--precision bf16` and
 `--device` are the config keys). The options below belong to the benchmark:
 
@@ -71,7 +71,7 @@ DEFAULT_PRESETS = ("pinpad", "small")
 POLICY_BATCH = 4
 # Options of the benchmark itself (everything else on the command line is a config override).
 OPTIONS = {"steps": 10, "seconds": 60.0, "warmup": 3, "policy-steps": 200, "peak-seconds": 1.0,
-           "peak-size": 1024, "json": ""}
+           "peak-size": 1024, "json": "", "config": []}
 
 
 # ---------------------------------------------------------------------------
@@ -384,6 +384,15 @@ def prepare(config) -> tuple[Any, dict[str, np.ndarray], torch.device, np.random
     return agent, batch, device, rng
 
 
+def build_config(presets: list[str], files: list[str], overrides: dict[str, Any]) -> cfg.Config:
+    """The presets, then the `--config` files (like `director train`'s), then the overrides."""
+    from director.run.resolve import config_files
+    config = cfg.build(presets)
+    for source, block in config_files(files):
+        config = config.update(block, source=source)
+    return config.update(overrides)
+
+
 def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str, Any]) -> dict[str, Any]:
     """Builds the agent and measures it; returns the figures (the JSON layout)."""
     agent, batch, device, rng = prepare(config)
@@ -440,7 +449,7 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     params = {name: sum(p.numel() for p in module.parameters()) for name, module in agent.nets.named_children()}
     return {
         "agent": config.agent, "task": config.task, "presets": presets, "code": _code_version(),
-        "overrides": {k: v for k, v in overrides.items()},
+        "overrides": {k: v for k, v in overrides.items()}, "config_files": list(options["config"]),
         "sizes": {"batch_size": config.batch_size, "chunk": config.replay.chunk,
                   "imag_horizon": config.imag_horizon, "deter": config.rssm.deter, "units": config.rssm.units,
                   "stoch": config.rssm.stoch, "classes": config.rssm.classes,
@@ -488,7 +497,8 @@ def format_table(r: dict[str, Any]) -> str:
     peak = r["matmul_peak"]
     load = " ".join(f"{x:.2f}" for x in m["load_avg_before"])
     gpu = f"{m['gpu']}, " if m.get("gpu") else ""
-    overrides = f", overrides {r['overrides']}" if r["overrides"] else ""
+    overrides = "".join([f", config files {' '.join(r['config_files'])}" if r.get("config_files") else "",
+                         f", overrides {r['overrides']}" if r["overrides"] else ""])
     peak_text = f"float32 {peak['float32_gflops']:.1f} GFLOP/s"
     if "bf16_gflops" in peak:
         peak_text += f", bf16 {peak['bf16_gflops']:.1f} GFLOP/s"
@@ -538,7 +548,7 @@ def main(argv: list[str]) -> int:
         print(__doc__.strip())
         return 0
     presets, overrides, options = parse_args(list(argv))
-    config = cfg.build(presets, overrides)
+    config = build_config(presets, options["config"], overrides)
     cfg.check_values(config)
     result = run(config, options, presets, overrides)
     print(format_table(result))

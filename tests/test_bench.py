@@ -219,6 +219,17 @@ def test_options_are_split_from_config_overrides():
         bench.parse_args(["--peak-seconds", "-1"])
 
 
+def test_config_files_apply_after_the_presets_and_before_the_overrides(tmp_path):
+    (tmp_path / "a.yaml").write_text("rssm: {deter: 96}\nbatch_size: 5\n")
+    (tmp_path / "b.yaml").write_text("batch_size: 6\n")
+    presets, overrides, options = bench.parse_args(
+        ["--configs", "pinpad", "debug", "--config", str(tmp_path / "a.yaml"), str(tmp_path / "b.yaml"),
+         "--rssm.deter", "80"])
+    config = bench.build_config(presets, options["config"], overrides)
+    assert (config.rssm.deter, config.batch_size, config.rssm.units) == (80, 6, 64)  # the override, b, debug
+    assert bench.parse_args(["--config", "one.yaml"])[2]["config"] == ["one.yaml"]
+
+
 def test_time_calls_runs_between_outside_the_timing():
     calls, between = [], []
     durations, cpu = bench.time_calls(lambda: calls.append(1), steps=3, seconds=60.0, sync=lambda: None,
