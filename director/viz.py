@@ -6,7 +6,9 @@
 Curves: the metric's values from each run's `metrics.jsonl` against the env
 step, written as PNG and SVG (`FILE` with both suffixes; default
 `<first logdir>/viz/<metric>.png`). Runs whose configs are equal except for
-`seed` and `logdir` form one group, drawn as the interquartile mean over its
+`seed`, `logdir` and the keys that change how a run executes or records but not
+what it learns (`threads`, `device`, `env.parallel`, `train.steps`, the log and
+save periods, `logger.*`: GROUP_IGNORES) form one group, drawn as the interquartile mean over its
 runs with a 95% percentile-bootstrap confidence band, after averaging each run
 within the bins of a common step grid; a group of one run is drawn as its raw
 values (with markers when it has one or two points). Legends name the config
@@ -39,7 +41,14 @@ from director.config import ConfigError, load_yaml
 from director.goal_strips import write_acting_strip, write_goal_strips
 from director.logger import read_metrics
 
-GROUP_IGNORES = ("seed", "logdir")  # config keys in which runs of one group may differ
+# Config keys in which runs of one group may differ: the seed, the logdir, and what changes how a run is
+# executed or recorded but not what it learns (a run on two threads and its seed on one are one method).
+GROUP_IGNORES = frozenset({
+    "seed", "logdir", "device", "threads", "compile", "dist.backend", "dist.timeout", "env.parallel",
+    "env.restart", "env.timeout", "env.max_failures", "env.backoff", "train.steps", "train.log_every",
+    "train.log_seconds", "train.save_every", "train.save_seconds", "train.video_every", "train.report_every",
+    "train.keep_checkpoints", "train.max_nonfinite", "train.log_keys_video", "train.log_keys_sum",
+    "train.log_keys_mean", "train.log_keys_max", "logger.outputs", "logger.progress", "logger.wandb_project"})
 
 
 @dataclasses.dataclass
@@ -82,7 +91,7 @@ def load_run(logdir: str | pathlib.Path) -> Run:
 
 
 def group_runs(runs: list[Run]) -> list[list[Run]]:
-    """Runs grouped by their config without `seed` and `logdir`, in order of first appearance."""
+    """Runs grouped by their config without GROUP_IGNORES (`seed`, `logdir`, ...), in order of first appearance."""
     groups: list[tuple[dict | None, list[Run]]] = []
     for run in runs:
         key = None if run.config is None else {k: v for k, v in run.config.items() if k not in GROUP_IGNORES}
@@ -96,7 +105,7 @@ def group_runs(runs: list[Run]) -> list[list[Run]]:
 
 
 def differing_keys(configs: list[dict]) -> list[str]:
-    """The config keys (but seed and logdir) whose values differ between `configs`, task and agent first."""
+    """The config keys (but GROUP_IGNORES) whose values differ between `configs`, task and agent first."""
     keys = sorted({k for c in configs for k in c if k not in GROUP_IGNORES},
                   key=lambda k: (k not in ("task", "agent"), k != "task", k))
     return [k for k in keys if len({repr(c.get(k)) for c in configs}) > 1]

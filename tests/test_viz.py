@@ -74,6 +74,17 @@ def test_runs_group_by_config_except_seed_and_logdir():
     assert group_labels([groups[0]]) == ["a0 + a1 (3 seeds)"]
 
 
+def test_runs_that_differ_only_in_how_they_ran_are_one_group_and_precision_is_another():
+    ran = [run("t1"), run("t2", 1), run("bf", 2), run("d", 3)]
+    ran[1].config.update({"threads": 2, "env.parallel": "none", "train.steps": 95000, "logger.progress": False})
+    ran[2].config.update({"precision": "bf16"})
+    ran[3].config.update({"rssm.deter": 128, "train.save_seconds": 60})
+    groups = group_runs(ran)
+    assert [[r.name for r in g] for g in groups] == [["t1", "t2"], ["bf"], ["d"]]
+    assert group_labels(groups) == ["precision=None, rssm.deter=64 (2 seeds)", "precision=bf16, rssm.deter=64",
+                                    "precision=None, rssm.deter=128"]
+
+
 def test_methods_that_differ_only_in_a_fifth_key_stay_apart_and_are_named_by_every_key():
     # A baseline and five one-key ablations (keys a-e) on two tasks: six methods, not five.
     base = {"agent": "director", "a": 0, "b": 0, "c": 0, "d": 0, "e": 0}
