@@ -1,7 +1,7 @@
 """`director eval`: run a trained agent for N episodes with mode actions and report its return.
 
     director eval --logdir X [--checkpoint FILE] [--episodes N] [--video] [--task T]
-                  [--greedy-manager] [--device D] [--seed S] [--out DIR]
+                  [--greedy-manager] [--device D] [--seed S] [--out DIR] [--threads N]
 
 Loads `X/config.yaml` (or the config inside the checkpoint) and the newest
 usable checkpoint of `X/checkpoints/` (or FILE) onto the requested device,
