@@ -259,6 +259,24 @@ def test_backprop_gradient_flows_through_the_trajectory():
     assert all(p.grad is None or not p.grad.any() for p in ac2.actor.parameters())
 
 
+def test_backprop_updates_move_the_actions_towards_higher_reward():
+    # The reward -|a|^2 of the actor's own (reparameterised) actions: 30 updates must shrink |a|^2 several
+    # times over; an objective of the wrong sign drives the actions to the bounds instead (about 2.9 here).
+    config = make_config(**{"actent.min": 0.0, "actent.max": 0.0, "actor_opt.lr": 1e-3})
+    ac = make_ac((2,), discrete=False, grad="backprop", config=config)
+    traj = toy_traj((2,), discrete=False, seed=5)
+
+    def energy():
+        with torch.no_grad():
+            return float((ac.policy({"deter": traj["deter"]}).sample() ** 2).sum(-1).mean())
+
+    before = energy()
+    for _ in range(30):
+        action = ac.policy({"deter": traj["deter"]}).rsample()
+        ac.update({**traj, "action": action, "reward_extr": -(action[:-1] ** 2).sum(-1)})
+    assert energy() < 0.4 * before, (before, energy())
+
+
 # --------------------------------------------------------------------------- entropy
 
 

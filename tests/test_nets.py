@@ -121,6 +121,28 @@ def test_conv_encoder_rejects_wrong_image_shape():
         nets.ConvEncoder(3, depth=4)(torch.rand(2, 64, 64, 1))
 
 
+def test_conv_decoder_matches_plain_nchw_computation():
+    torch.manual_seed(0)
+    dec = nets.ConvDecoder(10, 3, depth=4)
+    with torch.no_grad():  # a random bias and norm parameters, so that each one's place shows
+        for module in dec.net.modules():
+            for name in ("bias", "weight") if not isinstance(module, nn.ConvTranspose2d) else ("bias",):
+                if getattr(module, name, None) is not None:
+                    getattr(module, name).uniform_(-0.5, 0.5)
+    x = torch.randn(2, 3, 10)
+    convs = [m for m in dec.net if isinstance(m, nn.ConvTranspose2d)]
+    norms = [m for m in dec.net if not isinstance(m, nn.ConvTranspose2d) and list(m.parameters())]
+    h = x.reshape(6, 10, 1, 1)
+    for i, conv in enumerate(convs):
+        h = F.conv_transpose2d(h, conv.weight.contiguous(), conv.bias, stride=2)
+        if i < len(convs) - 1:
+            norm = norms[i]
+            h = F.layer_norm(h.permute(0, 2, 3, 1), (h.shape[1],), *norm.parameters(), eps=1e-3)
+            h = F.elu(h).permute(0, 3, 1, 2)
+    expected = torch.sigmoid(h.permute(0, 2, 3, 1)).reshape(2, 3, 64, 64, 3)  # (H, W, C): row i, column j
+    torch.testing.assert_close(dec(x), expected)
+
+
 @pytest.mark.parametrize("depth", [16, 64])
 @pytest.mark.parametrize("channels", [3, 1])
 def test_conv_decoder_shapes_and_range(depth, channels):
