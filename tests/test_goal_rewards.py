@@ -38,6 +38,25 @@ def test_stepwise_goal_rewards_closed_forms(name):
     assert gr.STEPWISE[name](g, f).item() == pytest.approx(expected, rel=1e-5)
 
 
+@pytest.mark.parametrize("name", sorted(gr.STEPWISE))
+def test_stepwise_goal_rewards_past_the_goal_and_opposite_it(name):
+    # g = (3, 4, 0), |g| = 5. Opposite: f = -2g (|f| = 10, g.f = -50, g - f = (9, 12, 0)); past it: f = 3g
+    # (|f| = 15, g.f = 75, g - f = (-6, -8, 0)). These reach the clips, the positive parts, the larger norm
+    # of cosine_lower and the sign of epsilon's mean, which one pair in the same direction does not.
+    expected = {  # name: (opposite, past)
+        "cosine_max": (-50 / 100, 75 / 225), "cosine_max_pos": (0.0, 75 / 225), "dot": (-50.0, 75.0),
+        "normed_inner": (-2.0, 3.0), "normed_inner_clip": (-1.0, 1.0), "normed_inner_clip_pos": (0.0, 1.0),
+        "norm": (-15.0, -10.0), "squared": (-225.0, -100.0),
+        "normed_squared": (-(81 + 144) / 25 / 3, -(36 + 64) / 25 / 3), "dir": (-10.0, 15.0),
+        "cosine_lower": (-50 / 5 / 10, 75 / 5 / 15), "cosine_lower_pos": (0.0, 1.0),
+        "cosine_frac": (-1.0 * 5 / 10, 1.0 * 5 / 15), "cosine_frac_pos": (0.0, 5 / 15),
+        "epsilon": (0.0, 1.0),  # mean(g - f) = 7 and -14/3: only a mean below 1e-3 counts
+    }[name]
+    g = torch.tensor([[3.0, 4.0, 0.0], [3.0, 4.0, 0.0]])
+    f = torch.tensor([[-6.0, -8.0, 0.0], [9.0, 12.0, 0.0]])
+    assert gr.STEPWISE[name](g, f).tolist() == pytest.approx(list(expected), rel=1e-5)
+
+
 def test_cosine_max_is_one_only_at_the_goal():
     g = torch.tensor([0.6, -0.3, 0.5])
     assert gr.cosine_max(g, g).item() == pytest.approx(1.0)

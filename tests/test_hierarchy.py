@@ -216,6 +216,13 @@ def test_each_reward_reaches_the_critics_its_preset_routes_it_to(preset):
     agent = make_director(preset)
     config = director_config(preset)
     seen = capture(agent)
+    expl_calls = []
+    expl_reward = agent.goal_ae.expl_reward
+
+    def recorded_expl_reward(deter):  # the exploration reward is sampled: keep what the update computed
+        expl_calls.append((deter.detach().clone(), expl_reward(deter)))
+        return expl_calls[-1][1]
+    agent.goal_ae.expl_reward = recorded_expl_reward
     metrics = agent.update(pinpad_batch())
     traj, worker, manager = seen["traj"], seen["worker"], seen["manager"]
     states = {k: traj[k][1:] for k in ("deter", "stoch")}
@@ -226,8 +233,13 @@ def test_each_reward_reaches_the_critics_its_preset_routes_it_to(preset):
     torch.testing.assert_close(traj["reward_goal"], goal)
     if "reward_extr" in traj:
         torch.testing.assert_close(traj["reward_extr"], extr)
-    if "reward_expl" in traj:
+    if "reward_expl" in traj:  # eq. 6 of the states arrived at, s_1 .. s_H
+        ((deter, reward),) = expl_calls
+        torch.testing.assert_close(deter, traj["deter"][1:])
+        torch.testing.assert_close(traj["reward_expl"], reward.float())
         assert traj["reward_expl"].shape == goal.shape and (traj["reward_expl"] >= 0).all()
+    else:
+        assert not expl_calls
     for level, received, view, scales in (("worker", worker, split_traj, config.worker_rews),
                                           ("manager", manager, abstract_traj, config.manager_rews)):
         expected = view(traj, 8, config.discount)
@@ -259,3 +271,30 @@ def test_report_goal_videos_hold_start_goal_and_rollout_rows():
         np.testing.assert_array_equal(rollout[0], start[0])  # the rollout begins at the start
     strip = report["goal_strip"]
     np.testing.assert_array_equal(strip[:, :4 * 64], report["task_impl_manager_image"][0])
+
+
+def test_goal_video_rows_are_the_start_the_decoded_goal_and_the_worker_rollout():
+    agent = make_director(worker_report_horizon=4)
+    torch.manual_seed(1)
+    deter = torch.randn(2, agent.config.rssm.deter) * 3  # two distinct starts, goals and rollouts
+    start = {"deter": torch.tanh(deter), "stoch": agent.wm.rssm.get_stoch(torch.tanh(deter))}
+    goal = torch.tanh(torch.randn(2, agent.config.rssm.deter) * 3)
+    torch.manual_seed(2)
+    with torch.no_grad():
+        video = agent._goal_video(start, goal)
+        torch.manual_seed(2)  # the rollout again, step by step: the worker's samples and the prior's
+        states = [start]
+        for _ in range(4):
+            action = agent.worker.policy(agent._worker_state(states[-1], goal)).sample()
+            states.append(agent.wm.rssm.img_step(states[-1], action))
+        frames = [agent.wm.decode_image({k: s[k][:, None] for k in ("deter", "stoch")})[:, 0] for s in states]
+        target = agent.goal_image(goal)
+
+    def row(images):  # [2, H, W, C] in [0, 1] -> the video's uint8 row, samples side by side
+        return (images.clamp(0, 1) * 255).to(torch.uint8).permute(1, 0, 2, 3).reshape(64, 2 * 64, 3).numpy()
+    assert video.shape == (5, 3 * 64, 2 * 64, 3)
+    for t, frame in enumerate(frames):
+        np.testing.assert_array_equal(video[t, :64], row(frames[0]))    # the start, held
+        np.testing.assert_array_equal(video[t, 64:128], row(target))    # the decoded goal, held
+        np.testing.assert_allclose(video[t, 128:], row(frame), atol=1)  # the rollout's frame t (rounding)
+    assert not np.array_equal(video[4, 128:], video[0, 128:])  # it moves

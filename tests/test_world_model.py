@@ -575,6 +575,11 @@ def test_report_open_loop_video(wm):
     truth = (data["image"][:6].numpy() * 255).astype(np.uint8)
     np.testing.assert_allclose(video[:, :64, 64:128].astype(int), truth[1].astype(int), atol=1)
     assert "image_loss_mean" in out and torch.equal(wm.kl_adapt.scale, scale)
+    # The middle row is the model's (an untrained one: far from the truth, open loop too), the bottom row
+    # (model - truth + 1) / 2 of the two rows above it, up to their uint8 rounding.
+    top, middle, bottom = (video[:, i * 64:(i + 1) * 64].astype(float) / 255 for i in range(3))
+    assert np.abs(middle[5:] - top[5:]).mean() > 0.1
+    np.testing.assert_allclose(bottom, np.clip((middle - top + 1) / 2, 0, 1), atol=1.5 / 255)
     # The still: frames 4, 5, 6, 7 (from the last context step on) side by side.
     strip = out["openl_image_strip"]
     assert strip.shape == (3 * 64, 4 * 6 * 64, 3)
