@@ -2,7 +2,6 @@
 
 import functools
 import json
-import time
 
 import gymnasium as gym
 import numpy as np
@@ -230,27 +229,64 @@ def test_config_files_apply_after_the_presets_and_before_the_overrides(tmp_path)
     assert bench.parse_args(["--config", "one.yaml"])[2]["config"] == ["one.yaml"]
 
 
-def test_time_calls_runs_between_outside_the_timing():
+class FakeClocks:
+    """Wall and CPU clocks that move only when told (`spend`), for the timing helpers' `time` module."""
+
+    def __init__(self):
+        self.wall = self.cpu = 0.0
+
+    def spend(self, wall: float, cpu: float | None = None) -> None:
+        self.wall += wall
+        self.cpu += wall if cpu is None else cpu
+
+    def perf_counter(self) -> float:
+        return self.wall
+
+    def process_time(self) -> float:
+        return self.cpu
+
+
+def test_time_calls_runs_between_outside_the_timing(monkeypatch):
+    clocks = FakeClocks()
+    monkeypatch.setattr(bench, "time", clocks)
     calls, between = [], []
-    durations, cpu = bench.time_calls(lambda: calls.append(1), steps=3, seconds=60.0, sync=lambda: None,
-                                      between=lambda: (between.append(1), time.sleep(0.05)))
-    assert len(calls) == 3 and len(durations) == 3
-    assert len(between) == 2  # between two calls, not after the last
-    assert sum(durations) < 0.05 and cpu < 0.05  # the sleeps are not timed
+    durations, cpu = bench.time_calls(lambda: (calls.append(1), clocks.spend(2.0, cpu=1.5)), steps=3,
+                                      seconds=60.0, sync=lambda: clocks.spend(0.5, cpu=0.0),
+                                      between=lambda: (between.append(1), clocks.spend(100.0)))
+    assert len(calls) == 3 and len(between) == 2  # between two calls, not after the last
+    assert durations == [2.5, 2.5, 2.5] and cpu == 4.5  # the call and its sync; not the betweens
     # the budget counts the calls only: a between that takes longer than it does not stop the timing
-    durations, _ = bench.time_calls(lambda: None, steps=4, seconds=0.01, sync=lambda: None,
-                                    between=lambda: time.sleep(0.02))
-    assert len(durations) == 4
+    durations, _ = bench.time_calls(lambda: clocks.spend(1.0), steps=4, seconds=3.5, sync=lambda: None,
+                                    between=lambda: clocks.spend(50.0))
+    assert durations == [1.0] * 4
+    durations, _ = bench.time_calls(lambda: clocks.spend(1.0), steps=10, seconds=2.5, sync=lambda: None)
+    assert durations == [1.0] * 3  # stops once the calls took `seconds`
 
 
-def test_env_speed_builds_each_task_with_the_options_its_maker_takes():
+def test_env_speed_builds_each_task_with_the_options_its_maker_takes(monkeypatch):
     # benchmarks/env_speed.py gives every env 64x64 frames and a seed; Pin Pad's maker takes no seed.
     env_speed = load_script("benchmarks/env_speed.py")
     env = env_speed.make("pinpad_five", {}, seed=3)
     obs, _ = env.reset(seed=3)
     assert obs["image"].shape == (64, 64, 3)
     env.close()
-    assert env_speed.measure_single("pinpad_five", {}, seconds=0.05) > 0
+    # The rate is the steps taken over the time they took: 0.01 s per step (a fake clock), 1 s of stepping.
+    clocks, made = FakeClocks(), []
+
+    def counted(task, options, seed):
+        made.append(env_speed_make(task, options, seed))
+        step = made[-1].step
+
+        def timed_step(action):
+            clocks.spend(0.01)
+            return step(action)
+        made[-1].step = timed_step
+        return made[-1]
+    env_speed_make = env_speed.make
+    monkeypatch.setattr(env_speed, "make", counted)
+    monkeypatch.setattr(env_speed, "time", clocks)
+    assert env_speed.measure_single("pinpad_five", {}, seconds=1.0) == pytest.approx(100.0)
+    assert clocks.wall == pytest.approx(1.0)  # two rounds of 50 steps
 
 
 def test_the_learner_bound_counts_every_update_of_a_train_step():

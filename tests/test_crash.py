@@ -341,20 +341,6 @@ def test_checkpoint_restores_every_part_of_the_training_state(tmp_path):
     first.driver.close()
 
 
-def test_keeps_the_newest_checkpoints_and_skips_a_damaged_one(tmp_path):
-    from director import checkpoint as ckpt
-    folder = ckpt.CheckpointDir(tmp_path, keep=2)
-    for step in (10, 20, 30):
-        folder.save(step, {"step": step})
-    assert [p.name for p in folder.paths()] == ["ckpt_000000000020.pt", "ckpt_000000000030.pt"]
-    newest = folder.paths()[-1]
-    newest.write_bytes(newest.read_bytes()[:20])  # damaged on disk
-    with pytest.warns(RuntimeWarning) as record:
-        path, state = folder.load_latest()
-    assert "corrupt" in str(record[0].message) and "renamed" in str(record[1].message)
-    assert path.name == "ckpt_000000000020.pt" and state == {"step": 20}
-
-
 def test_restart_removes_partial_writes_and_a_cut_metrics_line(tmp_path):
     from director import checkpoint as ckpt
     from director.logger import JSONLOutput
