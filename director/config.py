@@ -140,21 +140,20 @@ def coerce(key: str, value: Any, default: Any) -> Any:
                 return int(value)  # decimal, also with a leading 0 ('010' is 10)
             except ValueError:
                 pass
-            try:
-                number = float(value)
-            except ValueError:
+            number = _number(value)
+            if number is None:
                 fail()
-            if number.is_integer():
+            if float(number).is_integer():
                 return int(number)
         fail()
     if isinstance(default, float):
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
         if isinstance(value, str):
-            try:
-                return float(value)  # YAML 1.1 reads '1e-4' as a string
-            except ValueError:
+            number = _number(value)  # YAML 1.1 reads '1e-4' as a string
+            if number is None:
                 fail()
+            return float(number)
         fail()
     if isinstance(default, str):
         if isinstance(value, str):
@@ -171,6 +170,19 @@ def coerce(key: str, value: Any, default: Any) -> Any:
             return [coerce(f"{key}[{i}]", item, default[0]) for i, item in enumerate(value)]
         return list(value)
     raise ConfigError(f"config key '{key}' has an unsupported default {default!r}")
+
+
+def _number(text: str) -> int | float | None:
+    """A number written as Python or YAML writes it ('3e-4', 'inf', '.nan', '0x10'), else None."""
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return None
+    return value if isinstance(value, (int, float)) and not isinstance(value, bool) else None
 
 
 # How a command-line word reads for a bool key (YAML 1.1's words).

@@ -55,6 +55,9 @@ def test_command_line_words_are_read_by_the_keys_type_and_strings_stay_as_typed(
     assert (c.logdir, c.encoder.mlp_keys, c.logger.wandb_project, c.task) == ("12:30", "[xy]", "no", "2024-01-01")
     assert c.batch_size == 10 and c.env.size == [32, 48] and c.slow_target is False  # YAML 1.1: 8, ..., False
     assert c.train.log_keys_video == ["1.50"] and c.model_opt.lr == 1000.0
+    spelled = cfg.build([], cfg.parse_overrides(["--discount", ".inf", "--actor_opt.lr", "inf",
+                                                 "--batch_size", "0x10"])[1])  # YAML's and Python's spellings
+    assert spelled.discount == float("inf") and spelled.actor_opt.lr == float("inf") and spelled.batch_size == 16
     with pytest.raises(cfg.ConfigError, match="train.expl_until' was removed"):
         cfg.build([], cfg.parse_overrides(["--train.expl_until", "5"])[1])
     assert cfg.build([], cfg.parse_overrides(["--train.expl_until", "0"])[1]) == cfg.defaults()  # its only value
