@@ -176,6 +176,7 @@ class Replay:
                 with np.load(path, allow_pickle=False) as file:
                     episode = {key: file[key] for key in file.files}
                 length = _episode_length(episode)
+                episode["is_last"][-1] = True
             except Exception as error:  # numpy/zipfile/zlib raise many types for a damaged file
                 self.corrupt_files += 1
                 message = f"replay skipped the unreadable unfinished episode {path}: {type(error).__name__}: {error}"
@@ -183,8 +184,11 @@ class Replay:
                 warnings.warn(message, RuntimeWarning, stacklevel=3)
                 path.unlink(missing_ok=True)
                 continue
-            episode["is_last"][-1] = True
-            if length >= self.chunk and not nonfinite_keys(episode):
+            if length < self.chunk:
+                self.dropped_short += 1
+            elif nonfinite_keys(episode):
+                self.nonfinite_dropped += 1
+            else:
                 self._write(episode, length)  # load() below checks it as any other file
                 self.recovered_steps += length
             path.unlink()

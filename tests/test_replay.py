@@ -160,11 +160,24 @@ def test_unfinished_episodes_saved_at_a_checkpoint_are_ended_by_the_next_load(tm
 def test_a_damaged_unfinished_episode_is_skipped_with_a_warning(tmp_path):
     (tmp_path / "unfinished").mkdir()
     (tmp_path / "unfinished" / "worker0.npz").write_bytes(b"cut short")
+    np.savez(tmp_path / "unfinished" / "worker1.npz", reward=np.zeros(6, np.float32))  # no is_last
     Replay(tmp_path, capacity=100, chunk=4).add_episode(make_episode(10, tag=1))
     reader = Replay(tmp_path, capacity=100, chunk=4)
     with pytest.warns(RuntimeWarning, match="unreadable unfinished episode"):
         assert reader.load() == (1, 10)
-    assert reader.stats()["corrupt_files"] == 1 and not (tmp_path / "unfinished" / "worker0.npz").exists()
+    assert reader.stats()["corrupt_files"] == 2 and not list((tmp_path / "unfinished").iterdir())
+
+
+def test_a_saved_unfinished_episode_that_is_short_or_not_finite_is_dropped_and_counted(tmp_path):
+    (tmp_path / "unfinished").mkdir()
+    short, bad = make_episode(3, tag=1), make_episode(8, tag=2)
+    bad["reward"][2] = np.nan
+    np.savez(tmp_path / "unfinished" / "worker0.npz", **short)
+    np.savez(tmp_path / "unfinished" / "worker1.npz", **bad)
+    reader = Replay(tmp_path, capacity=100, chunk=4)
+    assert reader.load() == (0, 0) and reader.recovered_steps == 0
+    assert (reader.stats()["dropped_short"], reader.stats()["nonfinite_dropped"]) == (1, 1)
+    assert not list((tmp_path / "unfinished").iterdir())
 
 def test_log_keys_are_not_stored_and_episode_stacked_once():
     replay = Replay(None, capacity=10_000, chunk=4)
