@@ -117,7 +117,7 @@ class Replay:
     def _take_ongoing(self, worker: int) -> dict[str, np.ndarray]:
         """Worker's ongoing buffer, removed, as one episode of contiguous `[L, ...]` arrays."""
         buffer = self._ongoing.pop(worker)
-        episode = {key: np.stack([step[key] for step in buffer]) for key in buffer[0]}
+        episode = _stacked(buffer)
         buffer.clear()  # drop the per-step copies before the episode is kept
         return episode
 
@@ -152,8 +152,7 @@ class Replay:
             if len(buffer) < self.chunk:
                 self._forget_unfinished(worker)
                 continue
-            episode = {key: np.stack([step[key] for step in buffer]) for key in buffer[0]}
-            atomic_write_bytes(self._unfinished_path(worker), _compressed(episode))
+            atomic_write_bytes(self._unfinished_path(worker), _compressed(_stacked(buffer)))
             written += len(buffer)
         return written
 
@@ -373,6 +372,11 @@ class Replay:
 
 # What `stats` counts and a checkpoint keeps: episodes dropped as short or non-finite, evicted, files skipped.
 _COUNTS = ("dropped_short", "evicted", "corrupt_files", "nonfinite_dropped")
+
+
+def _stacked(steps: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """One episode's steps as contiguous `[L, ...]` arrays."""
+    return {key: np.stack([step[key] for step in steps]) for key in steps[0]}
 
 
 def _compressed(episode: dict[str, np.ndarray]) -> bytes:
