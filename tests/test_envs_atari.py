@@ -77,6 +77,33 @@ def test_lives_option_ends_the_episode_at_a_life_loss():
         assert terminated is lives and not truncated
 
 
+@pytest.mark.parametrize("lives", [True, False])
+def test_a_lost_life_ends_the_step_at_its_frame_with_lives(lives):
+    # With `lives` the episode ends at the frame that lost the life, not after the rest of the frame skip.
+    env = atari.Atari("breakout", repeat=4, lives=lives, seed=0)
+    env.reset()
+    inner, frames = env._ale_env.step, []  # the lives after each emulator frame of the agent step
+
+    def step(action):
+        result = inner(action)
+        frames.append(env._ale.lives())
+        return result
+
+    env._ale_env.step = step
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        start = env._ale.lives()
+        frames.clear()
+        terminated = env.step(int(rng.integers(18)))[2]
+        if env._ale.lives() < start:
+            break
+    assert terminated is lives
+    if lives:
+        assert frames[-1] == start - 1 and all(count == start for count in frames[:-1])
+    else:
+        assert len(frames) == 4
+
+
 def test_frame_cap_ends_the_episode_as_terminal(monkeypatch):
     monkeypatch.setattr(atari, "MAX_FRAMES", 40)
     env = atari.Atari("pong", repeat=4, seed=0, noops=0)

@@ -94,6 +94,24 @@ def test_unsupported_spaces_and_unknown_ids_fail_clearly(task, message):
         make_env(task)
 
 
+class OldGymEnv:
+    """The shape of an env of the older `gym` package: the same methods, but spaces of its own classes."""
+
+    class Discrete:
+        n, start = 2, 0
+
+        def __repr__(self):
+            return "Discrete(2)"
+
+    action_space = Discrete()
+    observation_space = None
+
+
+def test_an_env_that_is_not_a_gymnasium_env_is_named():
+    with pytest.raises(EnvError, match=r"expected a gymnasium.Env, got .*OldGymEnv"):
+        make_env("custom:old", env_fn=OldGymEnv)
+
+
 CORRIDOR = '''
 import gymnasium as gym, numpy as np
 

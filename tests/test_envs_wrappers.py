@@ -184,6 +184,14 @@ def test_dict_observation_resizes_images_and_flattens_vectors():
             DictObservation(ObsEnv(bad), (4, 4))
 
 
+@pytest.mark.parametrize("key", ["reward", "is_first", "is_last", "is_terminal", "action", "cont", "log_x"])
+def test_dict_observation_rejects_keys_that_every_step_carries(key):
+    # The driver and the agent would overwrite (or, for `log_*`, drop) such an observation.
+    space = gym.spaces.Dict({"pos": gym.spaces.Box(-1, 1, (2,), np.float32), key: gym.spaces.Box(-1, 1, (1,))})
+    with pytest.raises(EnvError, match=f"'{key}' are reserved.*rename"):
+        DictObservation(ObsEnv(space), (4, 4))
+
+
 # ---- the dm_env adapter, on a scripted fake dm_env ----------------------------------------------------
 
 class TimeStep(collections.namedtuple("TimeStep", "step_type reward discount observation")):

@@ -4,8 +4,9 @@ Full 18-action set, sticky actions with p = 0.25 (`sticky`), frame skip
 `repeat` with the rewards summed and the image max-pooled over the last two
 frames, 1–30 random no-ops at reset, optional grayscale (`gray`), area resize
 to `size`, a cap of 108,000 emulator frames per episode. With `lives` a lost
-life ends the episode as terminal (the next reset restarts the game). Every
-episode end is terminal, the frame cap included (is_terminal = is_last).
+life ends the episode as terminal at the frame that lost it (the next reset
+restarts the game). Every episode end is terminal, the frame cap included
+(is_terminal = is_last).
 """
 
 from __future__ import annotations
@@ -83,18 +84,16 @@ class Atari(gym.Env):
         return {"image": self._pooled(frame, None)}, {}
 
     def step(self, action):
-        reward, previous, frame = 0.0, None, None
-        terminated = truncated = False
+        reward, previous, frame, done = 0.0, None, None, False
         for _ in range(self._repeat):
             previous = frame
             frame, frame_reward, terminated, truncated, _ = self._ale_env.step(int(action))
             reward += float(frame_reward)
-            if terminated or truncated:
+            lives = self._ale.lives()
+            lost_life, self._last_lives = lives < self._last_lives, lives
+            done = terminated or truncated or (self._lives and lost_life)
+            if done:  # with `lives`, the frame that lost the life is the episode's last
                 break
-        lives = self._ale.lives()
-        lost_life = lives < self._last_lives
-        self._last_lives = lives
-        done = terminated or truncated or (self._lives and lost_life)
         # is_terminal = is_last (the 108k-frame cap counts as terminal)
         return {"image": self._pooled(frame, previous)}, reward, bool(done), False, {}
 

@@ -43,6 +43,10 @@ class ShiftDiscrete(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
 def adapt(env: gym.Env, size=(64, 64), repeat: int = 1) -> gym.Env:
     """Wraps a Gymnasium env into the registry's conventions (see the module docstring)."""
+    if not isinstance(env, gym.Env):  # e.g. an env of the older `gym` package, whose spaces are other classes
+        kind = type(env)
+        raise EnvError(f"expected a gymnasium.Env, got {kind.__module__}.{kind.__qualname__}; director speaks the "
+                       "Gymnasium API (`import gymnasium as gym`, spaces from `gymnasium.spaces`)")
     space = env.action_space
     if isinstance(space, gym.spaces.Discrete):
         if int(space.start) != 0:

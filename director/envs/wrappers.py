@@ -125,6 +125,10 @@ class NormalizeAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             self.env.action_space.dtype)
 
 
+# Keys that every step carries next to the env's observations (docs/algorithm.md §1.2); `log_*` names are info values.
+RESERVED_KEYS = ("action", "reward", "is_first", "is_last", "is_terminal", "cont")
+
+
 def _is_image(space: gym.Space) -> bool:
     return (isinstance(space, gym.spaces.Box) and space.dtype == np.uint8
             and (len(space.shape) == 2 or (len(space.shape) == 3 and space.shape[-1] in (1, 3, 4))))
@@ -136,7 +140,8 @@ class DictObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     An image (uint8 Box [h, w] or [h, w, C], C in 1, 3, 4) is resized to `size`
     and keeps its key (`image` for a bare Box); any other Box becomes a float32
     vector key (`vector` for a bare Box). Other spaces (Discrete, MultiDiscrete,
-    Tuple, nested Dict, ...) raise EnvError.
+    Tuple, nested Dict, ...) and keys that a step carries anyway (RESERVED_KEYS,
+    `log_*`) raise EnvError.
     """
 
     def __init__(self, env: gym.Env, size: tuple[int, int]):
@@ -152,6 +157,11 @@ class DictObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         else:
             raise EnvError(
                 f"unsupported observation space {space}; accepted: Box (image or vector) or a Dict of Boxes")
+        reserved = [key for key in items if key in RESERVED_KEYS or key.startswith("log_")]
+        if reserved:
+            raise EnvError(
+                f"observation key(s) {', '.join(map(repr, reserved))} are reserved: every step carries its own "
+                f"{', '.join(RESERVED_KEYS)}, and `log_*` names are for info values to log; rename them in the env")
         self._size = (int(size[0]), int(size[1]))
         self._images, self._vectors, spaces = [], [], {}
         for key, sub in items.items():
