@@ -19,6 +19,14 @@ from director.dists import entropy_bounds
 from director.normalize import Normalize
 from director.optim import AutoAdapt, Optimizer
 
+ACTOR_DISTS = {True: "onehot", False: "normal"}  # the actor's distribution for discrete / continuous actions
+
+
+def network_inputs(values: dict[str, torch.Tensor], keys: list[str]) -> torch.Tensor:
+    """The actor's and critics' inputs: `values[k]` for k in `keys` concatenated to [..., D], each flattened to
+    the rank of the state's `deter` (so `stoch [..., S, C]` may come first, or alone)."""
+    return nets.concat_inputs(values, keys, ref="deter")
+
 
 def lambda_return(reward: torch.Tensor, value: torch.Tensor, disc: torch.Tensor, lam: float) -> torch.Tensor:
     """λ-returns (eq. 10, algorithm.md §7.1): reward, disc [L, N], value [L+1, N] -> R [L, N].
@@ -75,9 +83,9 @@ class VFunction(nn.Module):
                             ) -> tuple[torch.Tensor, torch.Tensor]:
         """(λ-returns R [L, N], baseline v [L, N]), both from the slow target network.
 
-        `inputs` is `concat_inputs(traj, self.inputs)` [L+1, N, D], if the caller already has it.
+        `inputs` is `network_inputs(traj, self.inputs)` [L+1, N, D], if the caller already has it.
         """
-        inputs = nets.concat_inputs(traj, self.inputs) if inputs is None else inputs
+        inputs = network_inputs(traj, self.inputs) if inputs is None else inputs
         value = self._value(inputs, slow=True)  # [L+1, N], symexp'd
         reward = traj[f"reward_{self.name}"]
         disc = self.discount * traj["cont"][1:]
@@ -93,7 +101,7 @@ class VFunction(nn.Module):
         `return_and_baseline`.
         """
         traj = {k: v.detach() for k, v in traj.items()}
-        inputs = (nets.concat_inputs(traj, self.inputs) if inputs is None else inputs).detach()
+        inputs = (network_inputs(traj, self.inputs) if inputs is None else inputs).detach()
         ret, base = self.return_and_baseline(traj, inputs)
         dist = self.net(inputs[:-1])
         loss = -(dist.log_prob(ret) * traj["weight"][:-1]).mean()
@@ -146,6 +154,10 @@ class ImagActorCritic(nn.Module):
             raise ValueError(f"an actor-critic needs at least one non-zero reward scale, got {scales}")
         a = config.actor
         dist = config.actor_dist_disc if discrete else config.actor_dist_cont
+        if dist != ACTOR_DISTS[discrete]:
+            key = "actor_dist_disc" if discrete else "actor_dist_cont"
+            raise ValueError(f"{key} '{dist}' is not accepted for {'discrete' if discrete else 'continuous'} "
+                             f"actions; accepted: {ACTOR_DISTS[discrete]}")
         self.actor = nets.MLP(in_dim, self.act_shape, a.layers, a.units, a.act, a.norm, dist, a.outscale,
                               unimix=a.unimix, minstd=a.minstd, maxstd=a.maxstd)
         self.critics = nn.ModuleDict({k: VFunction(k, in_dim, inputs, config) for k in self.scales})
@@ -158,6 +170,10 @@ class ImagActorCritic(nn.Module):
         self.ent_shape = (self.act_shape[:-1] if discrete else self.act_shape) if self.perdim else ()
         self.actent_norm = config.actent_norm
         self.ent_lo, self.ent_hi = entropy_bounds(dist, self.act_shape, a.minstd, a.maxstd, perdim=self.perdim)
+        if self.actent_norm and not self.ent_hi > self.ent_lo:  # (ent − lo)/(hi − lo) would be 0/0 or reversed
+            needs = f"at least 2 classes, got the action shape {list(self.act_shape)}" if discrete else \
+                f"actor.minstd < actor.maxstd, got {a.minstd} and {a.maxstd}"
+            raise ValueError(f"actent_norm normalises the entropy between its bounds, which needs {needs}")
         e = config.actent
         target = e.target if actent_target is None else actent_target
         self.actent = AutoAdapt(self.ent_shape, target, e.min, e.max, e.vel, inverse=True, impl=e.impl,
@@ -167,11 +183,11 @@ class ImagActorCritic(nn.Module):
 
     def policy(self, state: dict[str, torch.Tensor]):
         """The action distribution at `state` (inputs are stop-gradiented, algorithm.md §3 and §7.2)."""
-        return self.actor(nets.concat_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
+        return self.actor(network_inputs({k: v.detach() for k, v in state.items()}, self.inputs))
 
     def update(self, traj: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         # The networks' inputs [L+1, N, D], concatenated once for the critics and the actor.
-        inputs = nets.concat_inputs(traj, self.inputs)
+        inputs = network_inputs(traj, self.inputs)
         metrics, targets = {}, {}
         for name, critic in self.critics.items():
             critic_metrics, targets[name] = critic.train_step(traj, inputs)
@@ -194,7 +210,7 @@ class ImagActorCritic(nn.Module):
         return metrics
 
     def _actor_loss(self, traj: dict, adv: torch.Tensor, inputs: torch.Tensor | None = None):
-        inputs = nets.concat_inputs(traj, self.inputs) if inputs is None else inputs
+        inputs = network_inputs(traj, self.inputs) if inputs is None else inputs
         dist = self.actor(inputs[:-1].detach())  # the policy's inputs are stop-gradiented, as in `policy`
         if self.grad == "reinforce":
             objective = dist.log_prob(traj["action"][:-1].detach()) * adv.detach()

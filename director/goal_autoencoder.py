@@ -50,9 +50,13 @@ class GoalAutoencoder(nn.Module):
         """q(z | g): goal [..., D] -> 8 independent 8-way categoricals."""
         return self.enc(goal.float())
 
+    def decoder_dist(self, skill: torch.Tensor):
+        """Skill [..., 8, 8] -> the decoder's distribution over goals [..., D]."""
+        return self.dec(skill.reshape(*skill.shape[:-2], -1))
+
     def decode(self, skill: torch.Tensor) -> torch.Tensor:
         """Skill [..., 8, 8] -> goal [..., D] (the decoder's mode)."""
-        return self.dec(skill.reshape(*skill.shape[:-2], -1)).mode()
+        return self.decoder_dist(skill).mode()
 
     def prior(self, shape: tuple) -> OneHotDist:
         """The uniform prior over skills, batch `shape`."""
@@ -66,7 +70,7 @@ class GoalAutoencoder(nn.Module):
         """VAE loss on goals [N, D] (eq. 4): mean(Σ_i (dec(z)_i − g_i)² + β·KL), z ~ q(z | g)."""
         goal = goal.detach().float()
         dist = self.encode(goal)
-        rec = -self.dec(dist.rsample().reshape(*goal.shape[:-1], -1)).log_prob(goal)
+        rec = -self.decoder_dist(dist.rsample()).log_prob(goal)
         kl = self.kl(dist)
         metrics = {"goalrec_mean": rec.detach().mean(), "goalrec_std": rec.detach().std(),
                    "goalkl_mean": kl.detach().mean(), "goalkl_std": kl.detach().std()}
@@ -88,12 +92,13 @@ class GoalAutoencoder(nn.Module):
         through a *sampled* skill, averaged over the D dimensions (the VAE loss sums)."""
         deter = deter.float()
         dist = self.encode(deter)
-        recon = self.decode(dist.sample())
+        dec = self.decoder_dist(dist.sample())
+        recon = dec.mode()
         if self.expl_impl == "squared":
             return ((recon - deter) ** 2).mean(-1)
         if self.expl_impl == "abs":
             return (recon - deter).abs().mean(-1)
-        loglik = -((recon - deter) ** 2).sum(-1)
+        loglik = dec.log_prob(deter)  # the decoder's, as in the loss: −Σ_i (dec(z)_i − g_i)² for mse
         kl = self.kl(dist)
         if self.expl_impl == "elbo_scaled":
             return kl - loglik / self.kl_adapt.scale.clamp(min=1e-8)

@@ -86,7 +86,8 @@ STEPWISE: dict[str, Callable] = {
     "epsilon": epsilon,
 }
 # Rewards that need more of the trajectory or the goal autoencoder.
-SPECIAL = ("diff", "enclogprob", "encprob", "enc_normed_cos", "enc_normed_squared")
+SKILL_REWARDS = ("enclogprob", "encprob", "enc_normed_cos", "enc_normed_squared")  # need the autoencoder's skills
+SPECIAL = ("diff", *SKILL_REWARDS)
 ALIASES = {"inner": "dot", "inner_normed": "normed_inner", "l2": "norm", "l2norm": "norm"}
 NAMES = tuple(STEPWISE) + SPECIAL + tuple(ALIASES)
 

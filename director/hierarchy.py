@@ -18,7 +18,7 @@ from director.actor_critic import ImagActorCritic
 from director.agent import LatentAgent
 from director.config import ConfigError
 from director.goal_autoencoder import GoalAutoencoder
-from director.goal_rewards import STEPWISE, goal_reward, resolve
+from director.goal_rewards import SKILL_REWARDS, STEPWISE, goal_reward, resolve
 from director.trajectory import abstract_traj, split_traj
 from director.world_model import WorldModel, imagine
 
@@ -55,6 +55,9 @@ class Director(LatentAgent):
         self.worker_rews = {k: config.worker_rews[k] for k in REWARDS}
         # Without the autoencoder's skills (appendix B ablation) the autoencoder is still trained, as
         # the source of the exploration reward; the manager then emits goals in (-1, 1)^D directly.
+        if self.goal_name in SKILL_REWARDS and not self.use_ae:
+            raise ValueError(f"goal_reward '{self.goal_name}' compares the manager's skill with the goal "
+                             "autoencoder's code of the goal, and goal_autoencoder: false has no skills")
         self.goal_ae = self.own("goal_ae", GoalAutoencoder(config, deter))
         self.skill_shape = tuple(config.skill_shape) if self.use_ae else (deter,)
         self.manager = self.own("manager", ImagActorCritic(
@@ -62,6 +65,8 @@ class Director(LatentAgent):
             scales=self.manager_rews, grad="reinforce", actent_target=config.manager_actent))
         inputs = list(config.worker_inputs)
         sizes = {"deter": deter, "stoch": feat - deter, "goal": deter, "delta": deter}
+        if not inputs or any(k not in sizes for k in inputs):
+            raise ValueError(f"worker_inputs {inputs} must name one or more of {', '.join(sizes)}")
         self.worker = self.own("worker", ImagActorCritic(
             config, in_dim=sum(sizes[k] for k in inputs), inputs=inputs, act_shape=act_space.shape,
             discrete=act_space.discrete, scales=self.worker_rews,

@@ -49,12 +49,23 @@ def select_keys(shapes: dict[str, tuple], cnn_pattern: str, mlp_pattern: str,
 
     A pattern is a regex matched at the start of the key, or `auto`: every key of the observation
     space, so images go to the CNN and vectors to the MLP, without the driver's reward and flags.
+    The CNN keys are stacked on channels, so their images must have one height and width.
     """
+    for pattern in (cnn_pattern, mlp_pattern):
+        try:
+            re.compile(pattern)
+        except re.error as error:
+            raise ValueError(f"the key pattern '{pattern}' is not a regular expression: {error}") from None
+
     def chosen(pattern: str, key: str) -> bool:
         return key not in STEP_KEYS if pattern == "auto" else re.match(pattern, key) is not None
 
     cnn = [k for k, s in shapes.items() if len(s) == 3 and chosen(cnn_pattern, k)]
     mlp = [k for k, s in shapes.items() if len(s) in mlp_ranks and chosen(mlp_pattern, k)]
+    sizes = {k: tuple(shapes[k][:2]) for k in cnn}
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"the CNN's image keys are stacked on channels and need one size, got {sizes} "
+                         f"(cnn_keys '{cnn_pattern}')")
     return cnn, mlp
 
 
@@ -263,7 +274,8 @@ class WorldModel(nn.Module):
             _, _, metrics = self.loss(data, update_kl=False)
             if not self.decoder.cnn_keys:
                 return metrics
-            n, context = min(6, data["is_first"].shape[0]), 5
+            # 5 observed steps, fewer in chunks of 6 steps or less: at least one step is predicted open loop.
+            n, context = min(6, data["is_first"].shape[0]), min(5, data["is_first"].shape[1] - 1)
             sub = {k: v[:n] for k, v in data.items()}
             embed = self.encoder(sub)
             post, _ = self.rssm.observe(embed[:, :context], sub["action"][:, :context],

@@ -307,6 +307,47 @@ def test_entropy_scale_shapes_and_normalisation(act_shape, discrete, perdim, sca
     torch.testing.assert_close(ac.actent.scale, expected.float())
 
 
+def test_the_actor_distribution_must_fit_the_action_space():
+    # One-hot samples are no continuous action and a Normal's are no discrete one: refused when built.
+    with pytest.raises(ValueError, match="actor_dist_cont 'onehot'.*accepted: normal"):
+        make_ac((3,), discrete=False, config=make_config(actor_dist_cont="onehot"))
+    with pytest.raises(ValueError, match="actor_dist_disc 'normal'.*accepted: onehot"):
+        make_ac((3,), discrete=True, config=make_config(actor_dist_disc="normal"))
+
+
+@pytest.mark.parametrize("act_shape, discrete, overrides", [
+    ((3,), False, {"actor.minstd": 0.5, "actor.maxstd": 0.5}),  # (ent − lo)/(hi − lo) = 0/0: a NaN actor loss
+    ((3,), False, {"actor.minstd": 1.0, "actor.maxstd": 0.5}),  # hi < lo: the bonus would shrink the entropy
+    ((1,), True, {}),                                           # one action: ln 1 = 0 = lo
+    ((8, 1), True, {}),                                         # skills of one class
+])
+def test_entropy_normalisation_needs_bounds_apart(act_shape, discrete, overrides):
+    with pytest.raises(ValueError, match="actent_norm"):
+        make_ac(act_shape, discrete, config=make_config(**overrides))
+    # Without the normalisation the entropy needs no bounds: the update is finite.
+    ac = make_ac(act_shape, discrete, config=make_config(actent_norm=False, **overrides))
+    metrics = ac.update(toy_traj(act_shape, discrete))
+    assert torch.isfinite(metrics["actor_loss"]) and metrics["actor_grad_overflow"] == 0
+
+
+def test_inputs_are_flattened_to_the_rank_of_deter_in_any_order():
+    # worker_inputs may list stoch [.., S, C] first or alone; it is flattened as when it follows deter.
+    traj = toy_traj()
+    traj["stoch"] = F.one_hot(torch.randint(0, 3, (L + 1, N, 2)), 3).float()
+    config = make_config()
+    for keys in (["stoch", "deter"], ["stoch"]):
+        in_dim = 6 + (IN if "deter" in keys else 0)
+        torch.manual_seed(0)
+        ac = ImagActorCritic(config, in_dim=in_dim, inputs=keys, act_shape=(3,), discrete=True,
+                             scales={"extr": 1.0}, grad="reinforce")
+        parts = {"stoch": traj["stoch"].reshape(L + 1, N, 6), "deter": traj["deter"]}
+        flat = torch.cat([parts[k] for k in keys], -1)
+        torch.testing.assert_close(ac.policy(traj).logits, ac.actor(flat).logits)
+        critic = ac.critics["extr"]
+        torch.testing.assert_close(critic.return_and_baseline(traj)[1], critic.target_net(flat[:-1]).mean)
+        assert torch.isfinite(ac.update(traj)["actor_loss"])
+
+
 def test_unknown_gradient_and_empty_scales_are_rejected():
     with pytest.raises(ValueError, match="reinforce, backprop"):
         make_ac(grad="dynamics")

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from director import config as cfg
-from director.dists import OneHotDist
+from director.dists import OneHotDist, symlog
 from director.goal_autoencoder import GoalAutoencoder
 
 D = 16
@@ -104,6 +104,24 @@ def test_exploration_reward_is_the_error_of_a_sampled_reconstruction(impl):
     # Sampled, not the mode: another draw gives another reward.
     torch.manual_seed(4)
     assert not torch.equal(ae.expl_reward(deter), reward)
+
+
+@pytest.mark.parametrize("impl", ["elbo_scaled", "elbo_unscaled"])
+def test_the_elbo_exploration_rewards_use_the_decoders_likelihood(impl):
+    # With a symlog decoder the likelihood is −Σ (out − symlog g)², as in the autoencoder's loss, and the
+    # reconstruction errors compare symexp(out) with g.
+    ae = make_ae(adver_impl=impl, **{"goal_decoder.dist": "symlog"})
+    with torch.no_grad():
+        ae.kl_adapt.scale.fill_(0.25)
+    deter = goals(12).reshape(3, 4, D) * 3
+    torch.manual_seed(3)
+    reward = ae.expl_reward(deter)
+    torch.manual_seed(3)
+    dist = ae.encode(deter)
+    out = ae.dec(dist.sample().reshape(3, 4, -1)).pred  # the decoder's raw output
+    nll = ((out - symlog(deter)) ** 2).sum(-1)
+    expected = ae.kl(dist) + (nll / 0.25 if impl == "elbo_scaled" else nll)
+    torch.testing.assert_close(reward, expected)
 
 
 def test_unknown_settings_are_rejected():

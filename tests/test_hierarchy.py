@@ -257,6 +257,31 @@ def test_each_reward_reaches_the_critics_its_preset_routes_it_to(preset):
         torch.testing.assert_close(traj["goal"], traj["skill"])
 
 
+@pytest.mark.parametrize("name", gr.SKILL_REWARDS)
+def test_skill_goal_rewards_are_refused_without_the_goal_autoencoder(name):
+    # They score the manager's skill, which the no_goal_ae manager does not have: refused when built,
+    # not at the first update after the prefill.
+    with pytest.raises(cfg.ConfigError, match=f"goal_reward '{name}'.*goal_autoencoder: false"):
+        make_director("no_goal_ae", goal_reward=name)
+    assert make_director(goal_reward=name).goal_name == name
+
+
+def test_worker_inputs_are_checked_and_taken_in_any_order():
+    for inputs in (["deter", "skill"], []):
+        with pytest.raises(cfg.ConfigError, match="worker_inputs .* one or more of deter, stoch, goal, delta"):
+            make_director(worker_inputs=inputs)
+    agent = make_director(worker_inputs=["stoch", "goal", "deter"])
+    batch = pinpad_batch()
+    _, state = agent.policy(obs_at(batch, 0, [True] * 4))
+    latent, goal = state["latent"], state["carry"]["goal"]
+    flat = torch.cat([latent["stoch"].flatten(-2), goal, latent["deter"]], -1)
+    with torch.no_grad():
+        torch.testing.assert_close(agent.worker.policy(agent._worker_state(latent, goal)).logits,
+                                   agent.worker.actor(flat).logits)
+    metrics = agent.update(batch)
+    assert torch.isfinite(metrics["worker_actor_loss"]) and metrics["worker_actor_grad_overflow"] == 0
+
+
 # --------------------------------------------------------------------------- report
 
 

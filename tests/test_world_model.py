@@ -587,6 +587,40 @@ def test_report_open_loop_video(wm):
     np.testing.assert_array_equal(strip[:, -6 * 64:], video[7])
 
 
+@pytest.mark.parametrize("t", [2, 5, 6])
+def test_report_of_a_short_chunk_predicts_at_least_its_last_step_open_loop(wm, t, monkeypatch):
+    # Chunks of 6 steps or less observe all but the last step (5 steps from 6 on).
+    data = preprocess(random_batch(2, t), torch.device("cpu"))
+    calls = []
+    imagine = wm.rssm.imagine
+    monkeypatch.setattr(wm.rssm, "imagine", lambda action, state: calls.append(action.shape[1]) or
+                        imagine(action, state))
+    out = wm.report(data, contextlib.nullcontext)
+    video = out["openl_image"]
+    assert calls == [t - min(5, t - 1)]  # the steps predicted open loop
+    assert video.shape == (t, 3 * 64, 2 * 64, 3)
+    truth = (torch.cat(list(data["image"]), 2) * 255).round().to(torch.uint8).numpy()  # [T, H, 2W, C]
+    np.testing.assert_allclose(video[:, :64].astype(int), truth.astype(int), atol=1)
+    assert out["openl_image_strip"].shape[0] == 3 * 64
+
+
+@pytest.mark.parametrize("key", ["encoder.cnn_keys", "encoder.mlp_keys", "decoder.cnn_keys", "decoder.mlp_keys"])
+def test_a_key_pattern_that_is_no_regular_expression_is_a_value_error(key):
+    # A ValueError, which the agent's builder reports as a config error (not a traceback of re.error).
+    with pytest.raises(ValueError, match=r"the key pattern '\[vec' is not a regular expression"):
+        WorldModel(make_config(**{key: "[vec"}), vector_space(), ACT)
+
+
+def test_image_keys_of_different_sizes_are_refused_when_the_model_is_built():
+    two = gym.spaces.Dict({"image": IMAGE, "map": gym.spaces.Box(0, 255, (32, 32, 3), np.uint8)})
+    with pytest.raises(ValueError, match="one size"):
+        WorldModel(make_config(**{"encoder.cnn_keys": ".*", "decoder.cnn_keys": "image"}), two, ACT)
+    with pytest.raises(ValueError, match="one size"):
+        WorldModel(make_config(**{"encoder.cnn_keys": "image", "decoder.cnn_keys": ".*"}), two, ACT)
+    model = WorldModel(make_config(**{"encoder.cnn_keys": "image", "decoder.cnn_keys": "image"}), two, ACT)
+    assert model.encoder.cnn_keys == model.decoder.cnn_keys == ["image"]
+
+
 # --------------------------------------------------------------------------- precision
 
 # Measured on this CPU (the fixed Pin Pad batch below, B 4, T 8, untrained debug model, sampling seeds 0-7):
