@@ -97,7 +97,7 @@ keys:
   replay.prio_ends: 'extra start indices after the last full chunk, as a fraction of the chunk (clipped to its last chunk: favours episode ends)'
 
   # --- train
-  train.steps: 'budget in env steps, summed over the envs (of every process under torchrun); training stops with a checkpoint there'
+  train.steps: 'budget in env steps, summed over the envs (of every process under torchrun); training stops with a checkpoint at the first step of all envs that reaches it (up to env.amount - 1 steps past it, env.amount x processes - 1 under torchrun)'
   train.train_every: 'env steps (summed over envs) between updates; the replay ratio is batch_size x chunk x train_steps / train_every (times the ranks of a distributed run, each of which trains on its own batch)'
   train.train_steps: 'updates each time one is due'
   train.train_fill: 'env steps of random actions in the replay before training begins'

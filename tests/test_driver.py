@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from director.envs import EnvError, make_env
-from director.run.driver import ActionSpace, Driver
+from director.run.driver import ActionSpace, Driver, EnvCrashed
 
 
 class EchoEnv(gym.Env):
@@ -102,6 +102,17 @@ def test_action_space_conversions():
 
 def make_unbuildable_env():
     raise EnvError("cannot make Gymnasium env 'Nope-v0': install the nope extra")
+
+
+def make_env_that_raises():
+    raise ValueError("the asset maze.xml is missing")
+
+
+def test_an_env_that_raises_in_its_worker_at_the_start_is_not_blamed_on_a_main_guard():
+    # The worker started (it imported the main script) and sent the env's traceback: the hint does not apply.
+    with pytest.raises(EnvCrashed, match="the asset maze.xml is missing") as raised:
+        Driver([make_env_that_raises], parallel=True)
+    assert "__main__" not in str(raised.value)
 
 
 @pytest.mark.parametrize("parallel", [False, True])

@@ -160,3 +160,43 @@ def test_episode_lengths_stop_a_prefill_whose_episodes_are_mostly_shorter_than_t
     assert issubclass(ShortEpisodes, ConfigError)  # the CLI prints it as one line with exit status 2
     fine = EpisodeLengths(chunk=16, task="t", sample=8)
     play(fine, [12, 15, 30, 40, 70, 80, 20, 90])  # 2 of 8 shorter: no error
+
+
+def test_episode_lengths_judge_episodes_in_the_order_they_started_not_ended():
+    from director.run.episodes import EpisodeLengths
+
+    # 16 envs start together; the odd ones play one short episode (20 transitions) first, every other episode
+    # is long (100). The 8 short ones end first, yet only 8 of the 24 episodes of the first 120 steps are short.
+    check = EpisodeLengths(chunk=64, task="t", sample=8)
+    lengths = {env: ([20] if env % 2 else []) + [100] * 3 for env in range(16)}
+    step = {env: 0 for env in range(16)}
+    for _ in range(120):
+        for env in range(16):
+            length = lengths[env][0]
+            check.add({"is_first": step[env] == 0, "is_last": step[env] == length - 1}, env)
+            step[env] += 1
+            if step[env] == length:
+                lengths[env].pop(0)
+                step[env] = 0
+        check.check()  # raised "8 of the first 8 episodes ... are shorter" after step 20, judged as they ended
+    assert len(check.lengths) == 24 and sum(length < 64 for length in check.lengths) == 8
+    assert check.lengths[:8] == [64, 20] * 4  # envs 0-7: long ones judged once they ran a chunk
+
+
+def test_episode_lengths_leave_out_an_episode_cut_short_by_a_reset():
+    from director.run.episodes import EpisodeLengths
+
+    check = EpisodeLengths(chunk=4, task="t", sample=2)
+    for t in range(3):  # cut after 3 transitions: its length is not known
+        check.add({"is_first": t == 0, "is_last": False}, 0)
+    for t in range(6):
+        check.add({"is_first": t == 0, "is_last": t == 5}, 0)
+        check.check()
+    assert check.lengths == [4]  # the second episode, judged once it ran a chunk
+
+
+def test_a_log_keys_value_that_is_no_regex_is_a_config_error_naming_the_key():
+    from director.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"train.log_keys_max='\^log_\(' is not a regular expression"):
+        EpisodeStats("^$", "^$", "^log_(")

@@ -9,7 +9,7 @@ import types
 import numpy as np
 import pytest
 
-from director import cli
+from director import cli, distributed
 from director import config as cfg
 from director.agent import RandomAgent
 from director.checkpoint import CheckpointDir
@@ -150,6 +150,23 @@ def test_the_phases_fill_the_replays_with_random_actions_then_train_every_train_
     assert "report/value" in logged[2] and "eval/value" in logged[2] and "report/value" not in logged[1]
     assert [r["train/updates"] for r in logged] == [0, 0, 3, 6, 6]
     assert trainer.step == 80 and trainer.logged_step == 80
+
+
+@pytest.mark.parametrize("ranks", [1, 4])
+def test_updates_per_env_step_are_the_same_on_more_ranks_than_train_every(tmp_path, ranks):
+    # Each transition is one env step of every rank (the step grows by the ranks): with train_every 2 and 3
+    # updates each time, 100 env steps make 50 x 3 updates, whether 1 rank takes them or 4 ranks 25 each.
+    trainer, _ = recording_trainer(tmp_path, **{"train.train_every": 2, "train.train_steps": 3})
+    trainer.driver.close()
+    trainer.world = distributed.World(size=ranks)
+    updates = []
+    trainer._update = lambda: updates.append(trainer.step)
+    for _ in range(100 // ranks):
+        trainer._count({}, 0)
+        trainer._update_if_due({}, 0)
+    assert trainer.step == 100 and len(updates) == 150
+    # Due at env steps 1, 3, 5, ...: one process updates at those steps; 4 ranks take steps 1 and 3 together.
+    assert updates[:6] == ([1, 1, 1, 3, 3, 3] if ranks == 1 else [4] * 6)
 
 
 def _episode_frames(directory):

@@ -41,6 +41,7 @@ from director.run.env_worker import (
     MAIN_GUARD_HINT,
     EnvCrashed,
     EnvFailed,
+    EnvRaised,
     LocalEnv,
     NonFiniteObservation,
     ProcessEnv,
@@ -91,7 +92,8 @@ class Driver:
         except BaseException as error:  # one env failed to start: stop the ones that did
             for env in self.envs:
                 env.kill()
-            if isinstance(error, EnvCrashed):  # only a first start can fail for want of a main guard
+            # A worker that died or hung at its first start may lack the main guard; one whose env raised does not.
+            if isinstance(error, EnvCrashed) and not isinstance(error, EnvRaised):
                 raise EnvCrashed(f"{error} while starting. {MAIN_GUARD_HINT}") from None
             raise
         self.obs_space = self.envs[0].observation_space

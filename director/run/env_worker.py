@@ -91,6 +91,10 @@ class EnvCrashed(RuntimeError):
     """One env worker crashed, hung or broke its pipe (the driver restarts it)."""
 
 
+class EnvRaised(EnvCrashed):
+    """The env in a worker raised an exception; its traceback is the message (the worker itself started)."""
+
+
 class EnvFailed(RuntimeError):
     """An env crashed and cannot be restarted, or failed `max_failures` times in a row."""
 
@@ -144,7 +148,7 @@ class ProcessEnv:
         except (EOFError, OSError, BrokenPipeError):
             raise EnvCrashed(f"env worker died (exit code {self.process.exitcode})") from None
         if status == "error":
-            raise EnvCrashed(f"env worker raised:\n{payload}")
+            raise EnvRaised(f"env worker raised:\n{payload}")
         if status == "env_error":
             self.process.join(timeout=5)
             raise EnvError(payload)

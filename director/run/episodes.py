@@ -32,8 +32,8 @@ class EpisodeStats:
     """
 
     def __init__(self, sum_keys: str, mean_keys: str, max_keys: str, task_metrics: Iterable = ()):
-        self.patterns = {"sum": re.compile(sum_keys), "mean": re.compile(mean_keys),
-                         "max": re.compile(max_keys)}
+        self.patterns = {kind: _log_pattern(kind, pattern)
+                         for kind, pattern in (("sum", sum_keys), ("mean", mean_keys), ("max", max_keys))}
         self.task_metrics = list(task_metrics)
         self.current: dict[int, dict[str, list]] = {}
         self.nonzero: set[str] = set()  # the log names that were not zero in some episode
@@ -77,6 +77,15 @@ class EpisodeStats:
         self.nonzero = set(state.get("nonzero_logs", ()))  # older checkpoints: none seen yet
         for metric in self.task_metrics:
             metric.load_state_dict(state)
+
+
+def _log_pattern(kind: str, pattern: str) -> re.Pattern:
+    """The regex of `train.log_keys_<kind>`; a malformed one is a ConfigError naming the key."""
+    try:
+        return re.compile(pattern)
+    except re.error as error:
+        raise ConfigError(f"config value train.log_keys_{kind}={pattern!r} is not a regular expression: "
+                          f"{error}") from None
 
 
 def side_by_side(frame: np.ndarray, image: np.ndarray) -> np.ndarray:
@@ -167,22 +176,46 @@ class ShortEpisodes(ConfigError):
 class EpisodeLengths:
     """Lengths (transitions, the reset included) of the episodes the prefill plays.
 
-    The replay keeps only episodes of at least `chunk` transitions. Once `sample` episodes have
-    finished, `check()` raises ShortEpisodes when more than half of them were shorter, naming a chunk
+    The replay keeps only episodes of at least `chunk` transitions. Once `sample` episodes are
+    judged, `check()` raises ShortEpisodes when more than half of them were shorter, naming a chunk
     that keeps at least 90% of them, instead of letting the prefill wait for the rare long episode.
+
+    Episodes are judged in the order they started, each once its length is known (it ended, or it
+    ran a chunk already) and every earlier one's is: with several envs the first episodes to end
+    are the short ones, which judged in that order would stop a run whose episodes are mostly long
+    enough. An episode that its env's reset cut short (a failed env, the end of the eval prefill)
+    is left out.
     """
 
     def __init__(self, chunk: int, task: str, sample: int = 8):
         self.chunk, self.task, self.sample = chunk, task, sample
-        self.current: dict[int, int] = {}
-        self.lengths: list[int] = []
+        self.current: dict[int, list[int]] = {}  # worker -> [start order of its episode, transitions so far]
+        self.started = 0                         # episodes started
+        self.next = 0                            # start order of the next episode to judge
+        self.known: dict[int, int] = {}          # start order -> length, of the episodes not judged yet
+        self.cut: set[int] = set()               # start orders of the episodes cut short
+        self.lengths: list[int] = []             # the judged episodes' lengths, in the order they started
 
     def add(self, transition: dict, worker: int) -> None:
-        self.current[worker] = 1 if transition["is_first"] else self.current.get(worker, 0) + 1
+        if transition["is_first"] or worker not in self.current:
+            if worker in self.current and self.current[worker][0] >= self.next:  # its episode did not end
+                self.cut.add(self.current[worker][0])
+            self.current[worker] = [self.started, 0]
+            self.started += 1
+        episode = self.current[worker]
+        episode[1] += 1
+        order, length = episode
         if transition["is_last"]:
-            self.lengths.append(self.current.pop(worker))
+            del self.current[worker]
+        if order >= self.next and (transition["is_last"] or length == self.chunk):  # a chunk long: kept when it ends
+            self.known[order] = length
 
     def check(self) -> None:
+        while self.next < self.started and (self.next in self.known or self.next in self.cut):
+            if self.next in self.known:
+                self.lengths.append(self.known.pop(self.next))
+            self.cut.discard(self.next)
+            self.next += 1
         if len(self.lengths) < self.sample:
             return
         lengths = np.asarray(self.lengths)

@@ -178,9 +178,12 @@ class Trainer:
         self.progress.note(metrics)
 
     def _update_if_due(self, transition: dict, worker: int) -> None:
-        if self.clocks["train"](self.step):
-            for _ in range(self.settings.train_steps):
-                self._update()
+        # One transition here is one env step of every rank: the clock sees each of those steps, so that a run on
+        # more ranks than `train_every` makes as many updates per env step as one process does.
+        for step in range(self.step - self.world.size + 1, self.step + 1):
+            if self.clocks["train"](step):
+                for _ in range(self.settings.train_steps):
+                    self._update()
 
     def _update(self) -> None:
         metrics = {f"train/{k}": v for k, v in self.learner.update().items()}
