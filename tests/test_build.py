@@ -1,5 +1,6 @@
 """Building a run from a config (director/run/build.py): env options, the device, settings."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -87,3 +88,18 @@ def test_the_run_says_its_device_threads_envs_and_precision():
     gym_run = config(task="gym:CartPole-v1", **{"env.parallel": "auto"})
     assert build.how_it_computes(gym_run, torch.device("cpu"), object()) == \
         f"cpu, {threads} torch thread(s), envs in worker processes"
+
+
+def test_the_eval_replay_samples_chunks_as_the_train_replay_does(tmp_path):
+    from test_replay import decode, make_episode
+
+    # With prio_starts 1 and prio_ends 0 the first chunk of a 40-step episode is drawn 9/41 of the time and the
+    # last 1/41 (the defaults, prio_ends 1, would draw the last 9/41): in both replays alike.
+    run = config(**{"replay.chunk": 8, "replay.prio_starts": 1.0, "replay.prio_ends": 0.0, "train.eval_fill": 100})
+    replays = build.make_replays(run, tmp_path, World())
+    for replay in replays:
+        replay.add_episode(make_episode(40, tag=1))
+        starts = np.concatenate([decode(replay.sample(500))[1] for _ in range(20)])
+        assert abs(np.mean(starts == 0) - 9 / 41) < 0.03 and np.mean(starts == 32) < 0.05
+    assert replays[1].directory == tmp_path / "eval_replay"
+    assert build.make_replays(config(**{"train.eval_fill": 0}), tmp_path / "other", World())[1] is None

@@ -166,6 +166,21 @@ def replay_directory(logdir: pathlib.Path, where: distributed.World) -> pathlib.
     return logdir / "replay" if where.size == 1 else logdir / "replay" / f"rank{where.rank}"
 
 
+def make_replays(config, logdir: pathlib.Path, where: distributed.World) -> tuple[Replay, Replay | None]:
+    """The train replay (this rank's shard) and the eval replay (the lead's, if `train.eval_fill`), both reloaded
+    from `logdir` and sampling chunks alike (`replay.chunk`, `replay.prio_*`)."""
+    def make(directory: pathlib.Path, capacity: int, seed: int) -> Replay:
+        replay = Replay(directory, capacity, config.replay.chunk, seed=seed,
+                        prio_starts=config.replay.prio_starts, prio_ends=config.replay.prio_ends)
+        replay.load()
+        return replay
+
+    replay = make(replay_directory(logdir, where), config.replay.size, distributed.rank_seed(config.seed, where.rank))
+    if config.train.eval_fill <= 0 or not where.lead:
+        return replay, None
+    return replay, make(logdir / "eval_replay", max(config.train.eval_fill * 10, 100000), config.seed + 1)
+
+
 def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, device: torch.device) -> Trainer:
     """The replays (reloaded from `logdir`), agents and checkpoint folder around a built driver.
 
@@ -173,14 +188,7 @@ def build_trainer(config, logdir: pathlib.Path, logger: Logger, driver: Driver, 
     """
     where = distributed.world()
     seed = distributed.rank_seed(config.seed, where.rank)
-    replay = Replay(replay_directory(logdir, where), config.replay.size, config.replay.chunk, seed=seed,
-                    prio_starts=config.replay.prio_starts, prio_ends=config.replay.prio_ends)
-    replay.load()
-    eval_replay = None
-    if config.train.eval_fill > 0 and where.lead:
-        eval_replay = Replay(logdir / "eval_replay", max(config.train.eval_fill * 10, 100000),
-                             config.replay.chunk, seed=config.seed + 1)
-        eval_replay.load()
+    replay, eval_replay = make_replays(config, logdir, where)
     t = config.train
     episodes = EpisodeStats(t.log_keys_sum, t.log_keys_mean, t.log_keys_max, episode_metrics(config.task))
     return Trainer(make_agent(config, driver.obs_space, driver.act_space, device),
