@@ -87,7 +87,8 @@ class TrainedAgent:
     """A trained agent that acts on the observations of its env, one env at a time.
 
     Attributes: `config` (the run's config), `step` (the env step of the checkpoint), `checkpoint`
-    (its path), `observation_space` and `action_space` of the env as the agent sees it, `repeat` (for how
+    (its path), `observation_space` and `action_space` of the env as the agent sees it (the latter a
+    `director.spaces.ActionSpace`, whose `space` is the Gymnasium space), `repeat` (for how
     many steps of the env that `act` works on each action is held: the run's `env.repeat` for `gym:` and
     `custom:` tasks, 1 for the built-in suites, whose `make_env` repeats inside), and `agent`, the
     Director, Dreamer or random agent itself.
@@ -131,18 +132,19 @@ class TrainedAgent:
         return self._action(self.action_space.to_env(outputs["action"][0])), state
 
     def evaluate(self, episodes: int = 10, seed: int | None = None) -> dict[str, Any]:
-        """Runs `episodes` episodes in fresh envs with mode actions; {returns, lengths, mean, std}."""
-        import torch
+        """Runs `episodes` episodes in fresh envs with mode actions; {returns, lengths, mean, std}.
 
+        `seed` (default: the run's seed + 1) seeds the envs and the policy's sampling: the same episodes as
+        `director eval --seed` plays.
+        """
         from director.run.build import make_driver
         from director.run.evaluate import run_episodes, split_quota
         seed = self.config.seed + 1 if seed is None else seed
-        torch.manual_seed(seed)
         config = self.config.update({"env.parallel": "none", "seed": seed}, source="evaluate")
         driver = make_driver(config, amount=len([q for q in split_quota(episodes, config.env.amount) if q]),
                              env_fn=self.env_fn)
         try:
-            played = run_episodes(self.agent, driver, episodes, None)
+            played = run_episodes(self.agent, driver, episodes, None, seed)
         finally:
             driver.close()
         returns = [episode["return"] for episode in played]

@@ -164,10 +164,14 @@ class CSVOutput:
             return list(csv.DictReader(file))
 
     def truncate_after(self, step: int) -> None:
-        """Drops the rows with step > `step` (after resuming from a checkpoint)."""
-        rows = self.rows()
-        kept = [row for row in rows if row.get("step", "").isdigit() and int(row["step"]) <= step]
-        if len(kept) != len(rows):
+        """Drops the rows with step > `step` (after resuming from a checkpoint) and a last row that a crash cut
+        short (without its line end: its values may be cut too, and the next row would be appended onto it)."""
+        if not self.path.exists():
+            return
+        cut = not self.path.read_bytes().endswith(b"\n")
+        rows = self.rows()[:-1] if cut else self.rows()
+        kept = [row for row in rows if (row.get("step") or "").isdigit() and int(row["step"]) <= step]
+        if cut or len(kept) != len(rows):
             atomic_write_bytes(self.path, self._text(kept, header=True))
 
     def _text(self, rows: list[dict], header: bool) -> bytes:

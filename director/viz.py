@@ -300,7 +300,7 @@ def plot_curves(runs: list[Run], metric: str, out: pathlib.Path, bins: int = 50,
         axes.set_ylabel(ylabel)
         axes.grid(alpha=0.3)
         axes.legend(loc="best", fontsize="small")
-    if panels > 1 or any(len(g) > 1 for g in group_runs(runs)):
+    if panels > len(tasks) or any(len(g) > 1 for g in group_runs(runs)):  # not over single runs drawn raw
         figure.suptitle("interquartile mean over seeds" + (" (and tasks)" if panels > len(tasks) else "")
                         + ", 95% bootstrap confidence interval", fontsize="small")
     return save_figure(figure, out)
@@ -355,7 +355,8 @@ between runs of the same task.
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
-        runs = [load_run(logdir) for logdir in args.logdir]
+        # A run named twice (`--logdir runs/* runs/a`) is one run, not two seeds of one method.
+        runs = [load_run(logdir) for logdir in {logdir.resolve(): logdir for logdir in args.logdir}.values()]
     except FileNotFoundError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

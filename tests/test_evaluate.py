@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import director
 from director import cli
 from director.checkpoint import CheckpointDir
 from director.lock import LogdirLock
@@ -34,6 +35,19 @@ def dreamer_run(tmp_path_factory):
     logdir = tmp_path_factory.mktemp("dreamer") / "run"
     assert cli.main(train_args(logdir, "dreamer", 60)) == 0
     return logdir
+
+
+@pytest.fixture(scope="module")
+def pendulum_runs(tmp_path_factory):
+    """{agent: logdir} of tiny runs on a Box-action task, whose returns tell apart every action taken."""
+    runs = {}
+    for agent in ("random", "dreamer"):
+        runs[agent] = tmp_path_factory.mktemp(agent) / "pendulum"
+        assert cli.main(["train", "--configs", "debug", "--agent", agent, "--task", "gym:Pendulum-v1",
+                         "--logdir", str(runs[agent]), "--device", "cpu", "--threads", "1", "--env.amount", "1",
+                         "--env.length", "30", "--replay.chunk", "8", "--train.train_fill", "40",
+                         "--train.eval_fill", "0", "--train.train_every", "20", "--steps", "60"]) == 0
+    return runs
 
 
 def summary(logdir):
@@ -148,3 +162,28 @@ def test_eval_into_a_locked_logdir_fails_at_once_and_out_elsewhere_works(random_
         out = tmp_path / "elsewhere"
         assert cli.main(["eval", "--logdir", str(random_run), "--episodes", "1", "--out", str(out)]) == 0
     assert json.loads((out / "summary.json").read_text())["episodes"] == 1
+
+
+@pytest.mark.parametrize("agent", ["random", "dreamer"])
+def test_one_seed_plays_the_same_episodes_in_director_eval_and_the_python_api(pendulum_runs, agent):
+    logdir = pendulum_runs[agent]
+    assert cli.main(["eval", "--logdir", str(logdir), "--episodes", "2", "--seed", "7"]) == 0
+    returns = summary(logdir)["returns"]
+    trained = director.load(logdir, device="cpu")
+    assert trained.evaluate(episodes=2, seed=7)["returns"] == returns
+    # Again: the sampling starts from the seed, not from where the last evaluation (or the checkpoint) left it.
+    assert trained.evaluate(episodes=2, seed=7)["returns"] == returns
+    assert trained.evaluate(episodes=2, seed=8)["returns"] != returns
+
+
+def test_eval_on_a_task_of_other_spaces_says_that_the_task_is_the_cause(pendulum_runs, dreamer_run, capsys):
+    logdir = pendulum_runs["dreamer"]
+    with pytest.warns(RuntimeWarning, match="trying an older checkpoint"):  # none fits; none is renamed aside
+        assert cli.main(["eval", "--logdir", str(logdir), "--task", "gym:MountainCarContinuous-v0"]) == 2
+    err = capsys.readouterr().err
+    assert "does not fit the agent" in err and "the run was trained on gym:Pendulum-v1, and --task takes a task " \
+        "with the same observation and action spaces" in err
+    assert not list((logdir / "checkpoints").glob("*.unusable"))
+    assert cli.main(["eval", "--logdir", str(dreamer_run), "--task", "gym:CartPole-v1"]) == 2  # no image key
+    err = capsys.readouterr().err
+    assert "cannot build the dreamer agent" in err and "the run was trained on pinpad_three, and --task" in err

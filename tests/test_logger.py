@@ -72,6 +72,18 @@ def test_csv_output_widens_its_header_and_drops_rows_after_a_resume(tmp_path):
     assert (tmp_path / "metrics.csv").read_text().splitlines() == ["step,a,b", "10,1.0,", "20,2.0,", "25,4.0,"]
 
 
+def test_csv_output_drops_a_row_cut_by_a_crash_instead_of_appending_onto_it(tmp_path):
+    logger = Logger(tmp_path, outputs=("jsonl", "csv"))
+    logger.log(10, {"a": 1.0})
+    logger.log(20, {"a": 2.5})
+    path = tmp_path / "metrics.csv"
+    path.write_bytes(path.read_bytes()[:-3])  # the last row cut within its value: "20,2."
+    again = Logger(tmp_path, outputs=("jsonl", "csv"))
+    again.resume(20)
+    again.log(30, {"a": 3.0})
+    assert path.read_text().splitlines() == ["step,a", "10,1.0", "30,3.0"]
+
+
 class FakeWandb:
     """The part of the wandb module the logger uses, recording every call."""
 

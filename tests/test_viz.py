@@ -245,6 +245,27 @@ def test_viz_draws_a_panel_per_task_and_the_aggregate_of_normalised_scores(tmp_p
     assert "task=pinpad_five" in svg and "aggregate" not in svg
 
 
+def test_panels_of_single_runs_are_not_titled_as_interquartile_means(tmp_path):
+    runs = [fake_run(tmp_path, "a", 0, "dreamer", [1, 2, 3], task="pinpad_three"),
+            fake_run(tmp_path, "b", 0, "dreamer", [1, 2, 3], task="pinpad_five")]
+    out = tmp_path / "score.png"
+    assert cli.main(["viz", "--logdir", *map(str, runs), "--out", str(out)]) == 0
+    svg = out.with_suffix(".svg").read_text()
+    assert "task=pinpad_five" in svg and "interquartile" not in svg and "confidence" not in svg
+    seed = fake_run(tmp_path, "a1", 1, "dreamer", [2, 3, 4], task="pinpad_three")  # now pinpad_three has 2 seeds
+    assert cli.main(["viz", "--logdir", *map(str, runs), str(seed), "--out", str(out)]) == 0
+    assert "interquartile mean over seeds, 95% bootstrap confidence interval" in out.with_suffix(".svg").read_text()
+
+
+def test_a_run_named_twice_is_one_run_not_two_seeds(tmp_path, monkeypatch):
+    run = fake_run(tmp_path, "d0", 0, "dreamer", [1, 2, 3])
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "score.png"
+    assert cli.main(["viz", "--logdir", str(run), "d0", "--out", str(out)]) == 0
+    svg = out.with_suffix(".svg").read_text()
+    assert "seeds" not in svg and "interquartile" not in svg
+
+
 def test_normalize_items_are_checked():
     from director.viz import NormalizeError, parse_normalize
     assert parse_normalize(["a=0:10", "b=-1:1.5"]) == {"a": (0.0, 10.0), "b": (-1.0, 1.5)}

@@ -34,6 +34,7 @@ import torch
 
 from director import checkpoint as ckpt
 from director import config as cfg
+from director.agent import RandomAgent
 from director.lock import LogdirLock, LogdirLocked
 from director.run.build import make_agent, make_driver, resolve_device
 from director.run.episodes import policy_images, side_by_side
@@ -122,16 +123,33 @@ def load_weights(agent, logdir: pathlib.Path, checkpoint: pathlib.Path | None, d
     return found
 
 
-def _no_checkpoint(logdir: pathlib.Path) -> ckpt.CheckpointError:
-    return ckpt.CheckpointError(f"no checkpoint in {logdir / 'checkpoints'}; train the run first "
+class NoCheckpoint(ckpt.CheckpointError):
+    """The run has no checkpoint (yet)."""
+
+
+def _no_checkpoint(logdir: pathlib.Path) -> NoCheckpoint:
+    return NoCheckpoint(f"no checkpoint in {logdir / 'checkpoints'}; train the run first "
                                 f"(director train --logdir {logdir}) or pass --checkpoint FILE")
 
 
-def run_episodes(agent, driver, episodes: int, video_key: str | None, report=None) -> list[dict[str, Any]]:
+def seed_sampling(agent, seed: int) -> None:
+    """Seeds what the policy samples from: torch's generator (the latent states, Director's goals) and the
+    random agent's own, whose state a checkpoint would otherwise carry over."""
+    torch.manual_seed(seed)
+    if isinstance(agent, RandomAgent):
+        agent.rng = np.random.default_rng(seed)
+
+
+def run_episodes(agent, driver, episodes: int, video_key: str | None, seed: int | None = None, report=None
+                 ) -> list[dict[str, Any]]:
     """Runs `episodes` episodes with mode actions; returns them in order of completion.
 
-    `report(text)`, when given, gets a line per finished episode.
+    A `seed` seeds the policy's sampling first (`seed_sampling`), so that one seed plays the same episodes
+    in `director eval` and `TrainedAgent.evaluate`. `report(text)`, when given, gets a line per finished
+    episode.
     """
+    if seed is not None:
+        seed_sampling(agent, seed)
     collector = EpisodeCollector(split_quota(episodes, len(driver)), video_key)
 
     def act(obs, state):
@@ -205,21 +223,29 @@ def _evaluate(args: argparse.Namespace, device: torch.device, out: pathlib.Path,
         overrides["task"] = args.task
     if args.greedy_manager:
         overrides["greedy_manager"] = True
+    trained_task = config.task
     config = config.update(overrides, source="director eval")
-    torch.manual_seed(seed)
     if args.threads:
         torch.set_num_threads(args.threads)
     driver = make_driver(config, amount=min(args.episodes, config.env.amount))
     try:
-        agent = make_agent(config, driver.obs_space, driver.act_space, device)
-        path, state = load_weights(agent, logdir, args.checkpoint, device, set_aside)
+        try:
+            agent = make_agent(config, driver.obs_space, driver.act_space, device)
+            path, state = load_weights(agent, logdir, args.checkpoint, device, set_aside)
+        except (cfg.ConfigError, ckpt.CheckpointError) as error:
+            missing = isinstance(error, NoCheckpoint) or (args.checkpoint is not None and not args.checkpoint.is_file())
+            if config.task == trained_task or missing:
+                raise
+            # An agent for the other task's spaces: the run's networks do not fit it.
+            raise type(error)(f"{error}; the run was trained on {trained_task}, and --task takes a task "
+                              f"with the same observation and action spaces") from None
         step = int(state.get("step", 0))
         keys = [k for k in config.train.log_keys_video if k in driver.obs_space.spaces]
         key = keys[0] if args.video and keys else None
         if args.video and key is None:
             print(f"[eval] the env has none of the video keys {config.train.log_keys_video}; no video")
         print(f"[eval] {args.episodes} episodes of {config.task} with {path.name} (step {step:,})", flush=True)
-        episodes = run_episodes(agent, driver, args.episodes, key, report=lambda text: print(text, flush=True))
+        episodes = run_episodes(agent, driver, args.episodes, key, seed, report=lambda text: print(text, flush=True))
     finally:
         driver.close()
     returns = [e["return"] for e in episodes]
