@@ -97,3 +97,10 @@ def test_an_env_fn_trains_in_process_when_it_cannot_be_pickled_and_load_needs_it
     assert agent.evaluate(episodes=1)["lengths"] == [6]
     with pytest.raises(EnvError, match="trained with an env_fn; pass it again"):
         director.load(logdir)
+
+
+def test_load_of_a_run_without_checkpoints_says_how_to_name_one(tmp_path):
+    from director.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match=r"no checkpoint in .*`checkpoint=` of director.load"):
+        director.load(tmp_path)

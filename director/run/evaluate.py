@@ -129,7 +129,8 @@ class NoCheckpoint(ckpt.CheckpointError):
 
 def _no_checkpoint(logdir: pathlib.Path) -> NoCheckpoint:
     return NoCheckpoint(f"no checkpoint in {logdir / 'checkpoints'}; train the run first "
-                                f"(director train --logdir {logdir}) or pass --checkpoint FILE")
+                        f"(director train --logdir {logdir}) or name a checkpoint file (`--checkpoint FILE`, "
+                        "or `checkpoint=` of director.load)")
 
 
 def seed_sampling(agent, seed: int) -> None:
