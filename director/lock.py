@@ -45,7 +45,8 @@ class LogdirLock:
         return self._fd is not None
 
     def acquire(self) -> LogdirLock:
-        """Takes the lock or raises LogdirLocked at once (no waiting); StorageError if the folder is unusable."""
+        """Takes the lock or raises LogdirLocked at once (no waiting); StorageError if the folder is unusable or the
+        lock file cannot be written (a full disk), the lock then released and a logdir it created removed."""
         if self._fd is not None:
             return self
         self._created_logdir = not self.logdir.exists()
@@ -57,9 +58,13 @@ class LogdirLock:
             fd = self._open_and_lock()
         record = {"pid": os.getpid(), "purpose": self.purpose, "command": " ".join(sys.argv),
                   "since": time.strftime("%Y-%m-%d %H:%M:%S")}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
         self._fd = fd
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+        except OSError as error:  # a full disk: let go of the lock (and the logdir this start created)
+            self.release()
+            raise storage_error(error, f"cannot write {self.path}") from None
         return self
 
     def _open_and_lock(self) -> int:

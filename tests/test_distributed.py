@@ -21,11 +21,11 @@ from test_crash import assert_same  # equal to the bit
 
 from director import bench, distributed
 from director import config as cfg
-from director.checkpoint import CheckpointDir, CheckpointMismatch
+from director.checkpoint import CheckpointDir, CheckpointError, CheckpointMismatch
 from director.envs import make_env
 from director.lock import LogdirLocked
 from director.run.build import make_agent
-from director.run.state import RunState, for_rank
+from director.run.state import RunState, for_rank, restore
 from director.spaces import ActionSpace
 
 TINY = {"rssm.deter": 32, "batch_size": 2, "replay.chunk": 6, "worker_report_horizon": 2, "env.length": 12,
@@ -459,3 +459,38 @@ def test_an_env_that_fails_on_one_rank_stops_every_rank_at_the_same_step_with_a_
     assert step == 2 * 65 and f"ckpt_{step:012d}.pt" in line
     state = torch.load(tmp_path / "run" / "checkpoints" / f"ckpt_{step:012d}.pt", weights_only=True)
     assert state["world"]["size"] == 2 and state["step"] == step
+
+
+class Unshared(Part):
+    """On rank 0, loading removes the checkpoint it came from: rank 1 then looks for it in vain, as on a
+    logdir that is not on a file system the ranks share."""
+
+    def __init__(self, path):
+        super().__init__()
+        self.path = path
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        if distributed.world().lead:
+            self.path.unlink()
+
+
+def _restore_from_unshared_logdir(rank, out):
+    folder = CheckpointDir(out / "checkpoints")
+    if rank == 0:
+        folder.save(8, {"step": 8, "world": {"size": 2, "ranks": [{}]}})
+    state = RunState()
+    state.add(step=Unshared(out / "checkpoints" / "ckpt_000000000008.pt"))
+    try:
+        restore(state, folder, "cpu")
+    except CheckpointError as error:
+        (out / f"error_{rank}.txt").write_text(str(error))
+
+
+def test_a_logdir_that_the_ranks_do_not_share_is_named_as_the_cause(tmp_path):
+    assert launch(_restore_from_unshared_logdir, tmp_path) == [0, 0]
+    lead, other = ((tmp_path / f"error_{rank}.txt").read_text() for rank in range(2))
+    cause = ("ckpt_000000000008.pt, which this rank cannot see: the logdir must be on a file system that every "
+             "rank shares")
+    assert "cannot all continue from" in lead and f"rank 1: rank 0 continues from {tmp_path}" in lead and cause in lead
+    assert other.startswith("rank 0 continues from") and cause in other

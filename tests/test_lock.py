@@ -1,5 +1,6 @@
 """The logdir lock: one holder at a time, the holder named, released on any exit, never stale."""
 
+import errno
 import fcntl
 import json
 import os
@@ -9,6 +10,7 @@ import sys
 
 import pytest
 
+from director.checkpoint import StorageError
 from director.lock import LOCK_NAME, LogdirLock, LogdirLocked
 
 HOLD = """
@@ -84,3 +86,22 @@ def test_a_start_that_locks_the_file_a_releasing_holder_removed_takes_the_new_on
     with pytest.raises(LogdirLocked, match=f"in use by process {os.getpid()}"):
         LogdirLock(logdir).acquire()  # a third start is kept out: the second holds the file in the folder
     second.release()
+
+
+def test_a_lock_file_that_cannot_be_written_fails_cleanly_and_lets_go(tmp_path, monkeypatch):
+    # A full disk: the lock file opens and locks, but its record cannot be written.
+    def full(fd, data, offset):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(os, "pwrite", full)
+    fresh = tmp_path / "fresh"
+    with pytest.raises(StorageError, match=rf"cannot write {fresh / LOCK_NAME}: the disk is full"):
+        LogdirLock(fresh).acquire()
+    assert not fresh.exists()  # the logdir this start created is gone again
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    with pytest.raises(StorageError):
+        LogdirLock(existing).acquire()
+    monkeypatch.undo()
+    LogdirLock(existing).acquire().release()  # the failed start holds no lock
+    with open(existing / LOCK_NAME) as file:
+        fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)

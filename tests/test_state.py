@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from director.checkpoint import CheckpointError
-from director.run.state import Attribute, PendingMetrics, RunState, Saved, TorchRNG, keep
+from director.run.state import Attribute, CudaRNG, PendingMetrics, RunState, Saved, TorchRNG, keep
 
 
 class Counter:
@@ -83,3 +83,33 @@ def test_pending_metrics_are_means_of_their_scalars_and_survive_a_checkpoint():
     assert means["train/loss"] == 2.0 and means["mixed"] == 2.0  # NaNs are ignored unless all are NaN
     assert math.isnan(means["nan"]) and "train/image" not in means  # not a scalar: not logged as one
     assert restored.means() == {}  # emptied by reading
+
+
+class FakeCuda:
+    """torch.cuda's generators on `count` devices, each state a one-element uint8 tensor."""
+
+    def __init__(self, monkeypatch, count):
+        self.states = [torch.tensor([i], dtype=torch.uint8) for i in range(count)]
+        for name, value in {"is_available": lambda: True, "device_count": lambda: len(self.states),
+                            "current_device": lambda: 0, "get_rng_state_all": lambda: list(self.states),
+                            "set_rng_state_all": self.set_all, "set_rng_state": self.set}.items():
+            monkeypatch.setattr(torch.cuda, name, value)
+
+    def set_all(self, states):
+        self.states = list(states)
+
+    def set(self, state, device):
+        self.states[device] = state
+
+
+def test_the_runs_cuda_generator_continues_on_another_device_and_another_number_of_them(monkeypatch):
+    trained = FakeCuda(monkeypatch, 1)
+    trained.states[0] = torch.tensor([42], dtype=torch.uint8)  # cuda:0 after training
+    saved = CudaRNG("cuda").state_dict()
+    resumed = FakeCuda(monkeypatch, 2)  # a machine with two GPUs, the run on the second
+    CudaRNG("cuda:1").load_state_dict(saved)
+    assert resumed.states[1].tolist() == [42]
+    same = FakeCuda(monkeypatch, 2)
+    CudaRNG("cuda:0").load_state_dict([torch.tensor([7], dtype=torch.uint8)] * 2)  # an earlier version's list
+    assert [s.tolist() for s in same.states] == [[7], [7]]
+    assert CudaRNG("cpu").state_dict()["device"] is None  # a run on the CPU uses none of them

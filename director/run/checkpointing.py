@@ -34,7 +34,7 @@ class RunCheckpoints:
         self.state.add(logged_step=Attribute(t, "logged_step"),  # older checkpoints: logged at their step
                        missing=lambda: setattr(t, "logged_step", t.step))
         self.state.add(nonfinite_updates=Attribute(learner, "nonfinite_updates"), missing=keep)
-        self.state.add(driver=t.driver, episodes=t.episodes, pending=t.pending, cuda_rng=CudaRNG(), missing=keep,
+        self.state.add(driver=t.driver, episodes=t.episodes, pending=t.pending, cuda_rng=CudaRNG(device), missing=keep,
                        local=True)
         self.state.add(config=Saved(config), missing=keep)
         if t.eval_replay is not None:

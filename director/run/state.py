@@ -118,6 +118,9 @@ def restore(state: RunState, checkpoints: CheckpointDir, device: str | torch.dev
     error = None
     if path is not None and not where.lead:
         try:
+            if not path.is_file():
+                raise CheckpointError(f"rank 0 continues from {path}, which this rank cannot see: the logdir must "
+                                      f"be on a file system that every rank shares")
             check_usable(path, load(path, device), use)
         except CheckpointError as failed:
             error = failed
@@ -153,14 +156,35 @@ class TorchRNG:
 
 
 class CudaRNG:
-    """The CUDA generators; restored only onto the same number of devices."""
+    """The CUDA generators, with the index of the run's device (`device`; None for a run on the CPU).
 
-    def state_dict(self) -> list[torch.Tensor] | None:
-        return torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+    All of them are restored onto as many devices; the run's own generator continues on the device of the
+    resumed run, whichever it is and however many there are (`--device cuda:1` after `cuda:0`, another machine).
+    """
 
-    def load_state_dict(self, state: list[torch.Tensor]) -> None:
-        if torch.cuda.is_available() and len(state) == torch.cuda.device_count():
-            torch.cuda.set_rng_state_all([s.cpu() for s in state])
+    def __init__(self, device: str | torch.device | None = None):
+        self.device = torch.device(device) if device is not None else None
+
+    def _index(self) -> int | None:
+        if self.device is None or self.device.type != "cuda":
+            return None
+        return self.device.index if self.device.index is not None else torch.cuda.current_device()
+
+    def state_dict(self) -> dict[str, Any] | None:
+        if not torch.cuda.is_available():
+            return None
+        return {"states": torch.cuda.get_rng_state_all(), "device": self._index()}
+
+    def load_state_dict(self, state: dict[str, Any] | list[torch.Tensor]) -> None:
+        if not torch.cuda.is_available():
+            return
+        # Earlier versions saved the list alone, without the device.
+        states, used = (state["states"], state["device"]) if isinstance(state, dict) else (state, None)
+        if len(states) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all([s.cpu() for s in states])
+        index = self._index()
+        if used is not None and index is not None and 0 <= int(used) < len(states):
+            torch.cuda.set_rng_state(states[int(used)].cpu(), index)
 
 
 class Saved:
