@@ -86,6 +86,7 @@ class Replay:
         self.corrupt_files = 0
         self.nonfinite_dropped = 0
         self.recovered_steps = 0  # steps of unfinished episodes that `load()` ended and kept
+        self._own_counts: dict[str, int] | None = None  # the counts before `load_state_dict` added a checkpoint's
 
     # ------------------------------------------------------------------ inserting
 
@@ -359,15 +360,17 @@ class Replay:
     def load_state_dict(self, state: dict) -> None:
         """Restores the RNG, and adds the saved counts to this process's own, so that they count over the whole
         run (a file that each `load()` skips is counted by each). A state without counts (older checkpoints)
-        adds none."""
+        adds none. A second state (a fallback to an older checkpoint) replaces the first one's counts."""
         try:
             self._rng.bit_generator.state = state["rng"]
             counts = {name: int(state.get("counts", {}).get(name, 0)) for name in _COUNTS}
         except (AttributeError, KeyError, TypeError, ValueError) as error:
             raise ValueError(f"replay state must be a dict {{'rng': <numpy PCG64 state>, 'counts': {{...}}}} from "
                              f"Replay.state_dict(); got {state!r:.200} ({error})") from None
+        if self._own_counts is None:  # this process's counts, before any checkpoint's were added
+            self._own_counts = {name: getattr(self, name) for name in _COUNTS}
         for name, count in counts.items():
-            setattr(self, name, getattr(self, name) + count)
+            setattr(self, name, self._own_counts[name] + count)
 
 
 # What `stats` counts and a checkpoint keeps: episodes dropped as short or non-finite, evicted, files skipped.

@@ -350,6 +350,17 @@ def test_the_counts_continue_over_a_resume_and_older_states_add_none(tmp_path):
     assert older.stats()["evicted"] == 0
 
 
+def test_a_fallback_to_an_older_checkpoint_replaces_the_newer_ones_counts():
+    # A newer checkpoint whose replay part loaded before a later part failed, then the older one: counted once.
+    newer = {"rng": Replay(None, 10, 4).state_dict()["rng"], "counts": {"evicted": 5, "dropped_short": 3}}
+    older = {"rng": newer["rng"], "counts": {"evicted": 2}}
+    restored = Replay(None, capacity=25, chunk=4)
+    restored.add_episode(make_episode(2, tag=8))  # this process's own count
+    restored.load_state_dict(newer)
+    restored.load_state_dict(older)
+    assert (restored.evicted, restored.dropped_short) == (2, 1)
+
+
 def test_sample_fills_given_output_arrays():
     def filled():
         replay = Replay(None, capacity=1000, chunk=4, seed=2)
