@@ -15,7 +15,7 @@ Presets, `--config` files and `--key value` overrides are config values as for `
                        The first updates of a process also pay for the heap's growth (page faults)
     --policy-steps P   timed policy calls at batch 4 (default 200)
     --peak-seconds X   how long to time the reference matmul at the end (default 1); a quarter of
-                       it is also sampled after every timed train step (see "matmul peak" below)
+                       it is also sampled between two timed train steps (see "matmul peak" below)
     --peak-size M      its size M x M (default 1024)
     --json FILE        also write the figures as JSON
 

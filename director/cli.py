@@ -154,9 +154,11 @@ def cmd_keys(argv: list[str]) -> int:
     from director import config_docs
     pattern = _pattern(args.pattern)
     defaults = cfg.defaults().flat
-    for key, value in defaults.items():
-        if pattern.search(key):
-            print(f"{key} = {value!r}\n    {config_docs.describe(key)}")
+    found = [key for key in defaults if pattern.search(key)]
+    if not found:
+        raise cfg.ConfigError(f"no config key matches '{args.pattern}'{cfg.near_hint(args.pattern, list(defaults))}")
+    for key in found:
+        print(f"{key} = {defaults[key]!r}\n    {config_docs.describe(key)}")
     return 0
 
 

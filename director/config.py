@@ -160,6 +160,9 @@ def coerce(key: str, value: Any, default: Any) -> Any:
             return value
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return str(value)  # e.g. `--precision 32` where the default is str
+        if isinstance(value, bool):  # YAML reads a bare off, on, yes, no, true, false as a bool
+            raise ConfigError(f"config key '{key}' expects str like {default!r}, got bool {value!r}: YAML reads "
+                              "a bare off, on, yes, no, true or false as a bool; quote the word ('off')")
         fail()
     if isinstance(default, list):
         if isinstance(value, str) and value.startswith("[") and value.endswith("]"):
@@ -332,9 +335,7 @@ class Config:
             return matches
         if any(p.startswith(key + ".") for p in self._flat):
             raise ConfigError(f"{source}: '{key}' is a group of keys, not a value")
-        near = difflib.get_close_matches(key, list(self._flat), n=5, cutoff=0.5)
-        hint = f"; did you mean {', '.join(near)}?" if near else ""
-        raise ConfigError(f"{source}: unknown config key '{key}'{hint}")
+        raise ConfigError(f"{source}: unknown config key '{key}'{near_hint(key, list(self._flat))}")
 
     def diff(self, other: Config) -> dict[str, tuple[Any, Any]]:
         """{path: (mine, theirs)} for every value that differs."""
@@ -354,6 +355,16 @@ class Config:
         return defaults().update(data, source=str(path))
 
 
+def near_hint(name: str, known: list[str]) -> str:
+    """'; did you mean a, b?' naming the known keys or presets nearest to `name` ('' when none is near).
+
+    A key whose last part is `name` (`lr` -> `model_opt.lr`) comes first, then the closest spellings.
+    """
+    tails = [k for k in known if k.rsplit(".", 1)[-1] == name and k != name]
+    near = list(dict.fromkeys(tails + difflib.get_close_matches(name, known, n=5, cutoff=0.5)))[:5]
+    return f"; did you mean {', '.join(near)}?" if near else ""
+
+
 def defaults() -> Config:
     return Config(presets()["defaults"])
 
@@ -364,8 +375,8 @@ def build(names: Iterable[str] = (), overrides: Mapping | None = None) -> Config
     config = Config(blocks["defaults"])
     for name in names:
         if name not in blocks or name in NOT_PRESETS:
-            known = ", ".join(k for k in blocks if k not in NOT_PRESETS)
-            raise ConfigError(f"unknown preset '{name}'; known: {known}")
+            known = [k for k in blocks if k not in NOT_PRESETS]
+            raise ConfigError(f"unknown preset '{name}'{near_hint(name, known) or ';'} known: {', '.join(known)}")
         config = config.update(blocks[name], source=f"preset '{name}'")
     if overrides:
         config = config.update(overrides)
@@ -391,6 +402,8 @@ def check_values(config: Config) -> None:
     need(config.transform_rewards in REWARD_TRANSFORMS, "transform_rewards", ", ".join(REWARD_TRANSFORMS))
     need(config.dist.backend in DIST_BACKENDS, "dist.backend", ", ".join(DIST_BACKENDS))
     check_ranges(config)
+    need(config.replay.size >= config.replay.chunk, "replay.size",
+         f"at least replay.chunk={config.replay.chunk} steps (a smaller replay holds one episode only)")
     find_suite(config.task)  # raises with the known tasks
 
 
@@ -491,9 +504,11 @@ def parse_overrides(argv: list[str], aliases: Mapping[str, str] | None = None
             raise ConfigError(f"unexpected argument '{token}'; expected --key value")
         values[key].append(token)
     for key, tokens in values.items():
-        if key == "configs":
+        if key == "configs" and tokens:
             names.extend(tokens)
             continue
+        if key == "configs":
+            raise ConfigError("--configs needs one or more preset names (`director train --help` lists them)")
         if not tokens:
             raise ConfigError(f"--{key} needs a value")
         overrides[aliases.get(key, key)] = tokens[0] if len(tokens) == 1 else tokens

@@ -7,7 +7,7 @@
 presets:
   small: 'sizes for a CPU with a few cores: deter 256, 16x16 latents, 2x256 MLPs, CNN depth 16 (the default on a CPU)'
   debug: 'tiny networks, short episodes, in-process envs: for tests and trying things in seconds'
-  bench_medium: 'the size used to compare throughput with other implementations'
+  bench_medium: 'the size used to compare throughput with other implementations, on Pin Pad Five from images (it sets the task and the encoder and decoder keys: name a suite preset after it)'
   pinpad: 'Pin Pad: image observations only'
   loconav: 'ant or quadruped mazes: image plus proprioception'
   dmc_vision: 'DeepMind Control Suite from pixels'

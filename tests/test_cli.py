@@ -85,6 +85,13 @@ def test_keys_lists_defaults_and_meanings(capsys):
                                        "than a chunk are not kept\n")
 
 
+def test_keys_says_when_no_key_matches_and_names_the_near_ones(capsys):
+    assert cli.main(["keys", "detr"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.startswith("error: no config key matches 'detr'; did you mean rssm.deter")
+
+
 def test_python_dash_m_director_is_the_command_line():
     import subprocess
     import sys

@@ -87,6 +87,34 @@ def test_unknown_key_names_nearest():
         cfg.build([], {"rssm": 3})
 
 
+def test_a_misspelt_preset_or_a_key_without_its_group_names_the_near_ones():
+    with pytest.raises(cfg.ConfigError, match=r"unknown preset 'smal'; did you mean small\? known: small, "):
+        cfg.build(["smal"])
+    with pytest.raises(cfg.ConfigError, match=r"unknown preset 'nothing_like_it'; known: small, "):
+        cfg.build(["nothing_like_it"])
+    with pytest.raises(cfg.ConfigError, match=r"unknown config key 'lr'; did you mean model_opt.lr, actor_opt.lr, "
+                                              r"critic_opt.lr, goal_opt.lr"):
+        cfg.build([], {"lr": 3e-4})
+
+
+def test_configs_without_a_preset_name_is_an_error_not_the_device_presets():
+    with pytest.raises(cfg.ConfigError, match="--configs needs one or more preset names"):
+        cfg.parse_overrides(["--configs", "--seed", "1"])
+    with pytest.raises(cfg.ConfigError, match="--configs needs one or more preset names"):
+        cfg.parse_overrides(["--seed", "1", "--configs"])
+    assert cfg.parse_overrides(["--configs=debug", "small"]) == (["debug", "small"], {})
+
+
+def test_a_yaml_word_read_as_a_bool_for_a_string_key_says_to_quote_it(tmp_path):
+    path = tmp_path / "my.yaml"
+    path.write_text("transform_rewards: off\n")  # YAML 1.1: False
+    with pytest.raises(cfg.ConfigError, match=r"transform_rewards' expects str like 'off', got bool False: YAML reads "
+                                              r"a bare off, on, yes, no, true or false as a bool; quote the word"):
+        cfg.defaults().update(cfg.load_yaml(path))
+    path.write_text("transform_rewards: 'off'\n")
+    assert cfg.defaults().update(cfg.load_yaml(path)).transform_rewards == "off"
+
+
 def test_config_is_immutable_and_update_returns_copy():
     c = cfg.defaults()
     with pytest.raises(AttributeError):
@@ -187,6 +215,13 @@ def test_a_saved_config_of_an_earlier_version_loads_under_the_new_names(tmp_path
 def test_a_removed_key_with_another_value_than_its_only_one_fails_saying_why(key, value, reason):
     with pytest.raises(cfg.ConfigError, match=f"'{key}' was removed .*{reason}"):
         cfg.build([], {key: value})
+
+
+def test_a_replay_smaller_than_one_chunk_is_refused():
+    # Every kept episode is at least a chunk long, so such a replay would only ever hold the newest one.
+    with pytest.raises(cfg.ConfigError, match=r"replay.size=10 is not accepted; accepted: at least replay.chunk=12"):
+        cfg.check_values(cfg.build(["pinpad", "debug"], {"replay.size": 10}))
+    cfg.check_values(cfg.build(["pinpad", "debug"], {"replay.size": 12}))
 
 
 def test_check_values_refuses_values_outside_their_set():

@@ -16,6 +16,23 @@ def test_without_presets_a_cpu_run_gets_small_and_a_gpu_run_the_paper_sizes(tmp_
     assert named.rssm.deter == 1024 and named.rssm.units == 64  # a named preset replaces the device's
 
 
+def test_a_resumed_run_does_not_claim_the_device_presets_that_it_does_not_apply(tmp_path, capsys):
+    config, logdir = resolve.resolve_run(["debug"], {"device": "cpu", "logdir": str(tmp_path / "run")})
+    config.save(logdir / "config.yaml") if logdir.mkdir() is None else None
+    capsys.readouterr()
+    again, _ = resolve.resolve_run([], {"device": "cpu", "logdir": str(logdir)})
+    out = capsys.readouterr().out
+    assert again == config and again.rssm.deter == 1024  # the saved debug config, not small
+    assert "presets: small" not in out and "continuing the run" in out
+
+
+def test_one_preset_name_given_as_a_string_is_that_preset(tmp_path):
+    # director.train(configs="debug") is the debug preset, not the presets d, e, b, u, g.
+    config, _ = resolve.resolve_run("debug", {"logdir": str(tmp_path / "run")})
+    assert config == resolve.resolve_run(["debug"], {"logdir": str(tmp_path / "run")})[0]
+    assert config.rssm.units == 64 and config.batch_size == 8
+
+
 def test_a_user_config_file_merges_like_a_preset_before_the_overrides(tmp_path):
     path = tmp_path / "my.yaml"
     path.write_text("rssm: {deter: 96}\n'.*\\.units': 48\ntrain.steps: 1000\nseed: 4\n")

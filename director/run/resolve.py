@@ -43,7 +43,7 @@ def config_files(sources: Iterable[str | pathlib.Path | Mapping[str, Any]]) -> l
             else (f"config file {source}", cfg.load_yaml(source)) for source in sources]
 
 
-def resolve_run(names: Iterable[str] = (), overrides: Mapping[str, Any] | None = None,
+def resolve_run(names: str | Iterable[str] = (), overrides: Mapping[str, Any] | None = None,
                 files: Iterable[str | pathlib.Path | Mapping[str, Any]] = (),
                 quiet: bool = False) -> tuple[cfg.Config, pathlib.Path]:
     """The config of a run and its logdir; an existing logdir's saved config wins.
@@ -51,7 +51,8 @@ def resolve_run(names: Iterable[str] = (), overrides: Mapping[str, Any] | None =
     On an existing logdir the saved config is the base; presets, config files and overrides
     given now are applied on top and each change is reported.
     """
-    named, overrides = list(names), dict(overrides or {})
+    named = [names] if isinstance(names, str) else list(names)  # configs="debug" is one preset, not five
+    overrides = dict(overrides or {})
     names = named
     user = config_files(files)
     if not names:
@@ -59,9 +60,6 @@ def resolve_run(names: Iterable[str] = (), overrides: Mapping[str, Any] | None =
         for source, block in user:
             probe = probe.update(block, source=source)
         names = list(device_presets(str(probe.update(overrides).device)))
-        if not quiet:
-            print(f"[config] presets: {', '.join(names) or 'none (the paper sizes)'} "
-                  f"(no --configs given; {'small' if names else 'full'} sizes suit this device)")
     requested = cfg.build(names)
     for source, block in user:
         requested = requested.update(block, source=source)
@@ -87,6 +85,9 @@ def resolve_run(names: Iterable[str] = (), overrides: Mapping[str, Any] | None =
             for key, (old, new) in saved.diff(config).items():
                 print(f"[config] {key}: {old!r} -> {new!r} (changed by this command line)")
     else:
+        if not named and not quiet:
+            print(f"[config] presets: {', '.join(names) or 'none (the paper sizes)'} "
+                  f"(no --configs given; {'small' if names else 'full'} sizes suit this device)")
         config = requested.update({"logdir": str(logdir)})
     cfg.check_values(config)
     return config, logdir
