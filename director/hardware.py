@@ -23,7 +23,9 @@ def native_bf16(device: torch.device) -> tuple[bool, str]:
     """(whether `device` computes bfloat16 natively, the reason in words)."""
     if device.type == "cuda":
         name = torch.cuda.get_device_name(device)
-        if torch.cuda.is_bf16_supported(including_emulation=False):
+        with torch.cuda.device(device):  # is_bf16_supported asks the current device; `device` may be another
+            supported = torch.cuda.is_bf16_supported(including_emulation=False)
+        if supported:
             return True, f"{name} supports bf16"
         return False, f"{name} has no native bf16"
     if device.type != "cpu":

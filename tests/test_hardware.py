@@ -1,3 +1,4 @@
+import contextlib
 import warnings
 
 import pytest
@@ -60,3 +61,21 @@ def test_keep_freed_memory_turns_mmap_and_trimming_off(monkeypatch):
     monkeypatch.setattr(hardware.ctypes, "CDLL", lambda name: types.SimpleNamespace(mallopt=mallopt))
     assert hardware.keep_freed_memory.__wrapped__()  # the function itself, not its once-per-process cache
     assert calls == [(-4, 0), (-1, 2**31 - 1)]
+
+
+def test_auto_asks_the_cuda_device_of_the_run_not_the_current_one(monkeypatch):
+    # Two GPUs: cuda:0 (current) without bf16, cuda:1 with it.
+    current = [0]
+
+    @contextlib.contextmanager
+    def device(which):
+        before, current[0] = current[0], torch.device(which).index
+        yield
+        current[0] = before
+
+    monkeypatch.setattr(torch.cuda, "device", device)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda which: f"GPU {torch.device(which).index}")
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: current[0] == 1)
+    assert hardware.native_bf16(torch.device("cuda:1")) == (True, "GPU 1 supports bf16")
+    assert hardware.native_bf16(torch.device("cuda:0")) == (False, "GPU 0 has no native bf16")
+    assert current == [0]
