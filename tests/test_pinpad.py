@@ -343,10 +343,16 @@ def test_the_results_script_scores_only_the_last_full_length_episodes():
 
 
 def test_the_results_script_reads_the_sequence_prefixes_and_rewards_from_the_frames():
-    # docs/results/pinpad_visits.py reads which pad the player is on from the frames alone; the full
-    # sequence 1 -> 2 -> 3 it counts there must be the env's own rewards, over a random episode.
+    # docs/results/pinpad_visits.py reads the pad under the player and the env's history from the frames
+    # alone; the full sequence 1 -> 2 -> 3 it counts there must be the env's own rewards, over a random episode.
     visits = _results_script("pinpad_visits")
-    assert visits.entered_pads(np.array([0, 1, 1, 0, 1, 2, 0, 0, 3, 3])) == [1, 2, 3]
+    # Histories as the status bar shows them: 1, 2, 3 registered (the reward), then 1 while the countdown
+    # runs, then the clear at the teleport and 2 after it.
+    histories = [[], [1], [1], [1, 2], [1, 2, 3], [2, 3, 1], [], [2], [2, 3]]
+    assert visits.registered_pads(histories, 3) == [1, 2, 3, 1, 0, 2, 3]
+    assert visits.prefix_counts(visits.registered_pads(histories, 3), 3) == [1, 1]  # the clear ends the run
+    # Cleared, and pad 3 registered in the same step:
+    assert visits.registered_pads([[], [1], [1, 2], [1, 2, 3], [3]], 3) == [1, 2, 3, 0, 3]
     assert visits.prefix_counts([2, 1, 2, 1, 2, 3, 3, 1, 3], 3) == [2, 1]  # 1-2 twice, 1-2-3 once
     assert visits.prefix_counts([1, 2, 3, 2, 3], 3) == [1, 1]  # after a completion the sequence restarts
     env = make_env("pinpad_three")
@@ -363,7 +369,10 @@ def test_the_results_script_reads_the_sequence_prefixes_and_rewards_from_the_fra
             rewards.append(r)
             reward += r
         labels = visits.pad_under_player(np.stack(frames), LAYOUTS["three"])
-        prefixes = visits.prefix_counts(visits.entered_pads(labels), 3)
+        tiles = env.unwrapped.tiles
+        assert labels.tolist() == [max(int(tiles[y, x]), 0) for x, y in players], seed  # the pad under the player
+        registered = visits.registered_pads(visits.history_in_status_bar(np.stack(frames), 3), 3)
+        prefixes = visits.prefix_counts(registered, 3)
         assert prefixes[-1] == reward / 10 and prefixes[0] >= prefixes[-1], seed
         # The status bar holds the env's history at every frame, and the progress read from it is 3
         # (the whole sequence) at the rewarded steps.
@@ -377,6 +386,25 @@ def test_the_results_script_reads_the_sequence_prefixes_and_rewards_from_the_fra
         rewarded += reward > 0
     env.close()
     assert rewarded >= 2
+
+
+def test_the_results_script_does_not_count_a_pad_the_player_spawned_on_and_left(tmp_path, capsys):
+    # The reset frame shows pad 1 lit under the player, but the env registers a pad only in a step that
+    # ends on it: leaving pad 1 with the first move, then entering pads 2 and 3, is no 1 -> 2 -> 3.
+    visits = _results_script("pinpad_visits")
+    env = fresh()
+    env.player = (4, 4)                                       # corner of pad 1
+    frames, rewards = [env.render()], [0.0]
+    for a in [RIGHT] + [DOWN] * 5 + [RIGHT] + [UP] * 5 + [RIGHT] * 5:
+        obs, r, *_ = env.step(a)
+        frames.append(obs["image"])
+        rewards.append(r)
+    assert list(env.history) == [2, 3] and sum(rewards) == 0
+    (tmp_path / "replay").mkdir()
+    np.savez(tmp_path / "replay" / "episode.npz", image=np.stack(frames), reward=np.array(rewards, np.float32),
+             action=np.zeros((len(frames), 5), np.float32))
+    visits.main([str(tmp_path)])
+    assert "prefixes 1-2: 0, 1-3: 0 reward 0" in capsys.readouterr().out
 
 
 def _rewarded_episode():

@@ -3,7 +3,8 @@
     python docs/results/pinpad_probe.py LOGDIR [--checkpoint FILE] [--episodes 4] [--out strip.png]
 
 Loads the agent of LOGDIR (its newest checkpoint) and two groups of replay episodes: the first ones
-(written by the random prefill) and the latest ones (written by the agent). For each group it encodes
+(begun by the random prefill: with `--episodes` above their number, only those) and the latest ones (written
+by the agent). For each group it encodes
 `--episodes` episodes with the world model (posterior states) and prints:
 
 - the reward head's mean prediction where a reward was given, and where it was not, split by the pad the
@@ -35,15 +36,25 @@ from director import nets
 from director.envs.pinpad import LAYOUTS
 
 try:  # the same folder's script: which pad the player stands on, read from the frames
-    from pinpad_visits import pad_under_player, sequence_progress
+    from pinpad_visits import pad_under_player, prefill_episodes, sequence_progress
 except ImportError:  # run from elsewhere
     import sys
     sys.path.insert(0, str(pathlib.Path(__file__).parent))
-    from pinpad_visits import pad_under_player, sequence_progress
+    from pinpad_visits import pad_under_player, prefill_episodes, sequence_progress
 
 
-def load_episodes(logdir: pathlib.Path, first: bool, count: int) -> list[dict[str, np.ndarray]]:
+def episode_length(path: pathlib.Path) -> int:
+    """The length in a replay file's name, `<timestamp>-<uuid>-<length>.npz`."""
+    return int(path.stem.rsplit("-", 1)[1])
+
+
+def load_episodes(logdir: pathlib.Path, first: bool, count: int, fill: int = 0,
+                  envs: int = 1) -> list[dict[str, np.ndarray]]:
+    """The first `count` replay episodes (`first`), at most those the random prefill of `fill` steps on `envs`
+    envs began (the later ones are the agent's), or the latest `count`."""
     files = sorted((logdir / "replay").glob("*.npz"))
+    if first:
+        count = min(count, prefill_episodes([episode_length(f) for f in files], fill, envs))
     chosen = files[:count] if first else files[-count:]
     return [dict(np.load(f)) for f in chosen]
 
@@ -189,8 +200,11 @@ def main() -> None:
     groups = {"random prefill (first episodes)": True, "latest episodes": False}
     rows = []
     for name, first in groups.items():
-        episodes = load_episodes(args.logdir, first, args.episodes)
+        episodes = load_episodes(args.logdir, first, args.episodes, trained.config.train.train_fill,
+                                 trained.config.env.amount)
         print(f"== {name}: {len(episodes)} episodes")
+        if not episodes:
+            continue
         for key, value in {**probe(agent, episodes, pads), **imagined_reward(agent, episodes)}.items():
             print(f"   {key}: {value:.4g}")
         rows.append(strip(agent, episodes[0]))

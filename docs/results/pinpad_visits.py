@@ -5,12 +5,12 @@
 A pad is drawn in full colour while the player stands on it and tinted otherwise, so the frames in
 `LOGDIR/replay/*.npz` tell which pad the player was on at every step. Episodes are listed in the order
 they finished (file names start with a timestamp) and numbered from 1, as in docs/results.md's tables.
-Prints, per episode: its length (a shorter one was
-ended by a stop of the run, docs/troubleshooting.md), the pads visited, the steps spent
-on each, how often the player entered each prefix of the target sequence (1 → 2, 1 → 2 → 3, ...; the last one
-is a reward), and the reward; then where the player stayed (its most frequent cell, the shares of steps in the
-left half x < 8 and the top half y < 7) and the share of each action. Last, the mean score of the last 20
-full-length episodes, with its standard error.
+Prints, per episode: its length (a shorter one was ended by a stop of the run, docs/troubleshooting.md), the
+pads visited, the steps spent on each, how often the env registered each prefix of the target sequence
+(1 → 2, 1 → 2 → 3, ...; the last one is a reward; read from the history in the status bar), and the reward;
+then where the player stayed (its most frequent cell, the shares of steps in the left half x < 8 and the top
+half y < 7) and the share of each action. Last, the distinct pads per full-length episode (the mean over all
+of them and over the last 10) and the mean score of the last 20 full-length episodes, with its standard error.
 """
 
 from __future__ import annotations
@@ -94,17 +94,28 @@ def sequence_progress(images: np.ndarray, num_pads: int) -> np.ndarray:
     return progress
 
 
-def entered_pads(labels: np.ndarray) -> list[int]:
-    """The pads in the order the player entered them: the env's history before it keeps only the last n
-    (a pad registers when the player steps onto it from another tile and it is not the last entry)."""
-    on_pads = labels[labels > 0]
-    if not len(on_pads):
-        return []
-    return [int(on_pads[0])] + [int(b) for a, b in zip(on_pads[:-1], on_pads[1:]) if a != b]
+def registered_pads(histories: list[list[int]], num_pads: int) -> list[int]:
+    """The pads in the order the env registered them, read from its history at each frame (as
+    `history_in_status_bar` gives it), with a 0 where the env cleared the history (the teleport after a reward).
+
+    The frames' pad colours alone do not tell this: a pad the player spawns on at reset and leaves with its
+    first move (or after moving only into walls) is never registered, and the clear forgets the pads entered
+    during the countdown."""
+    entries = []
+    for before, after in zip(histories[:-1], histories[1:]):
+        if after == before:
+            continue
+        appended = bool(after) and (after[:-1] == before or (len(before) == num_pads and after[:-1] == before[1:]))
+        if not appended:  # cleared, and at most one pad registered after the clear in the same step
+            entries.append(0)
+        if after:
+            entries.append(after[-1])
+    return entries
 
 
 def prefix_counts(entered: list[int], n: int) -> list[int]:
-    """For k = 2..n: how often the pads 1..k were entered in a row (k = n: the sequence completed)."""
+    """For k = 2..n: how often the pads 1..k were registered in a row (k = n: the sequence completed); a 0 entry,
+    a cleared history, ends the run."""
     counts = [0] * (n - 1)
     run = 0  # length of the target prefix that ends at the current entry
     for pad in entered:
@@ -114,6 +125,28 @@ def prefix_counts(entered: list[int], n: int) -> list[int]:
         if run == n:
             run = 0
     return counts
+
+
+def prefill_episodes(lengths: list[int], fill: int, envs: int) -> int:
+    """How many of the first episodes (`lengths` in the order they finished) the random prefill began: the
+    `envs` envs step together from step 0, every transition one env step, and the prefill acts while fewer than
+    `fill` steps (all envs together) were taken. Exact where the episodes have one length, as Pin Pad's."""
+    clocks = [0] * max(envs, 1)  # each env's transitions so far: the step its current episode began at
+    count = 0
+    for length in lengths:
+        env = clocks.index(min(clocks))  # with one length, the env whose episode ends next
+        if clocks[env] * len(clocks) >= fill:
+            break
+        clocks[env] += length
+        count += 1
+    return count
+
+
+def full_length_pads(lengths: list[int], visited: list[int], n: int = 10) -> tuple[float, float, int]:
+    """The mean number of distinct pads stood on per full-length episode, over all of them and over the last n
+    (a shorter episode, cut by a stop of the run, had fewer steps to wander), and how many there were."""
+    counts = np.array([v for length, v in zip(lengths, visited) if length == max(lengths)])
+    return float(counts.mean()), float(counts[-n:].mean()), len(counts)
 
 
 def last_full_episodes(lengths: list[int], rewards: list[float], n: int = 20) -> tuple[float, float, int]:
@@ -136,8 +169,9 @@ def main(argv=None) -> None:
         visited_counts, lengths, rewards = [], [], []
         for number, path in enumerate(sorted((logdir / "replay").glob("*.npz")), start=1):
             with np.load(path) as episode:
-                labels = pad_under_player(episode["image"], pads)
-                where = where_and_how(episode["image"], episode["action"])
+                episode_images = episode["image"]
+                labels = pad_under_player(episode_images, pads)
+                where = where_and_how(episode_images, episode["action"])
                 reward = float(episode["reward"].sum())
                 length = len(episode["reward"])  # shorter than the env's episodes: ended by a stop of the run
             steps = {k: int((labels == k).sum()) for k in range(1, len(pads) + 1)}
@@ -145,13 +179,14 @@ def main(argv=None) -> None:
             visited_counts.append(len(visited))
             lengths.append(length)
             rewards.append(reward)
-            prefixes = prefix_counts(entered_pads(labels), len(pads))
+            histories = history_in_status_bar(episode_images, len(pads))
+            prefixes = prefix_counts(registered_pads(histories, len(pads)), len(pads))
             shown = ", ".join(f"1-{k + 2}: {c}" for k, c in enumerate(prefixes))
             print(f"episode {number:3d} ({length} steps): pads {visited or '-'} steps on pads {steps} "
                   f"prefixes {shown} reward {reward:g}\n    {where}")
-        counts = np.array(visited_counts)
-        print(f"episodes {len(counts)}; distinct pads per episode: mean {counts.mean():.2f}, "
-              f"last 10 mean {counts[-10:].mean():.2f}")
+        mean, last, count = full_length_pads(lengths, visited_counts)
+        print(f"episodes {len(lengths)} ({count} of full length); distinct pads per full-length episode: "
+              f"mean {mean:.2f}, last 10 mean {last:.2f}")
         mean, spread, count = last_full_episodes(lengths, rewards)
         print(f"score over the last {count} full-length episodes: {mean:.1f} ± {spread:.1f} (mean ± s.e.)")
 
