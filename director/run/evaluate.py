@@ -138,7 +138,7 @@ def seed_sampling(agent, seed: int) -> None:
     random agent's own, whose state a checkpoint would otherwise carry over."""
     torch.manual_seed(seed)
     if isinstance(agent, RandomAgent):
-        agent.rng = np.random.default_rng(seed)
+        agent.rng = np.random.default_rng(seed)  # not `reseed`, which mixes in the agent's own seed
 
 
 def run_episodes(agent, driver, episodes: int, video_key: str | None, seed: int | None = None, report=None
