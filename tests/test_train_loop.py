@@ -269,3 +269,22 @@ def test_cartpole_trains_with_auto_keys_after_a_clear_error_about_its_short_epis
     records = _records(tmp_path / "b")
     assert records[-1]["step"] == 300 and records[-1]["train/updates"] > 0
     assert np.isfinite(records[-1]["train/model_loss_mean"])
+
+
+@pytest.mark.parametrize("phase", ["eval prefill", "prefill"])
+def test_a_prefill_whose_episodes_never_end_stops_with_a_clear_error(tmp_path, monkeypatch, phase):
+    # Pin Pad without a time limit never ends an episode, and the replay keeps finished episodes only: each
+    # prefill gives up after 100 x its fill (the floor lowered from 1,000 to 0 steps) instead of waiting for good.
+    from director.run import episodes
+    monkeypatch.setattr(episodes, "PATIENCE_FLOOR", 0)
+    fills = {"train.eval_fill": 10, "train.train_fill": 1000} if phase == "eval prefill" else {
+        "train.eval_fill": 0, "train.train_fill": 10}
+    trainer, agent = recording_trainer(tmp_path, **{"env.length": 10**9, "train.steps": 5000, **fills})
+    try:
+        with pytest.raises(episodes.EndlessEpisodes, match=rf"^the {phase} took 1,002 env steps and its replay still "
+                           r"holds no finished episode of at least replay.chunk=12 steps .*--env.length N"):
+            trainer.run()
+    finally:
+        trainer.driver.close()
+    assert issubclass(episodes.EndlessEpisodes, cfg.ConfigError)  # the CLI prints it as one line with exit status 2
+    assert not [c for c in agent.calls if c[0] == "update"]

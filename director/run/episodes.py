@@ -169,6 +169,24 @@ class VideoRecorder:
         self.wanted, self.frames = bool(state["wanted"]), None
 
 
+class EndlessEpisodes(ConfigError):
+    """A prefill played far more steps than it needs and its replay still holds no finished episode."""
+
+
+PATIENCE_FLOOR = 1000  # a prefill waits for a finished episode for 100 x max(its fill, this) env steps
+
+
+def give_up_without_episodes(phase: str, steps: int, fill: int, chunk: int, task: str) -> None:
+    """Raises EndlessEpisodes once a prefill took 100 times its `fill` steps (at least 100 x PATIENCE_FLOOR)
+    and its replay holds no episode: the replay keeps finished episodes only, so a task whose episodes never
+    end (no time limit) would keep the prefill waiting for good."""
+    if steps > 100 * max(fill, PATIENCE_FLOOR):
+        raise EndlessEpisodes(
+            f"the {phase} took {steps:,} env steps and its replay still holds no finished episode of at least "
+            f"replay.chunk={chunk} steps of {task}; the replay keeps finished episodes only: give the task's "
+            f"episodes an end with --env.length N, or a smaller --replay.chunk")
+
+
 class ShortEpisodes(ConfigError):
     """Most episodes are shorter than `replay.chunk`, so the replay would keep almost none of them."""
 

@@ -35,7 +35,7 @@ from director.replay import Replay
 from director.run.checkpointing import RunCheckpoints
 from director.run.control import Clocks, Rate, Settings
 from director.run.driver import Driver
-from director.run.episodes import EpisodeLengths, EpisodeStats, VideoRecorder
+from director.run.episodes import EpisodeLengths, EpisodeStats, VideoRecorder, give_up_without_episodes
 from director.run.learner import Learner
 from director.run.lockstep import Lockstep
 from director.run.metrics import agent_reports, gather_metrics
@@ -60,7 +60,7 @@ class Trainer:
                  eval_replay: Replay | None = None, device: str | torch.device = "cpu", config: dict | None = None,
                  task: str = "the task"):
         self.agent, self.random_agent, self.replay, self.eval_replay = agent, random_agent, replay, eval_replay
-        self.driver, self.logger, self.settings, self.episodes = driver, logger, settings, episodes
+        self.driver, self.logger, self.settings, self.episodes, self.task = driver, logger, settings, episodes, task
         self.world = distributed.world()
         s = settings
         self.learner = Learner(agent, replay, s.batch_size, s.max_nonfinite)
@@ -118,9 +118,10 @@ class Trainer:
         steps = []  # one entry per transition; these steps do not count as training steps
 
         def done() -> bool:
-            if len(steps) > 100 * max(fill, 1000):
-                raise RuntimeError("eval prefill produced no episode long enough for the replay chunk")
-            return len(steps) >= fill and replay.episodes > 0
+            if replay.episodes > 0:
+                return len(steps) >= fill
+            give_up_without_episodes("eval prefill", len(steps), fill, replay.chunk, self.task)
+            return False
 
         self.driver.reset()
         self._fresh_streams(0, replay)
@@ -135,9 +136,17 @@ class Trainer:
         if not self._prefilled():
             print(f"[train] prefilling the replay with the random agent ({s.train_fill:,} steps)")
             self._fresh_streams(1, self.replay)
+            start = self.step
+
+            def done() -> bool:
+                if self._prefilled():
+                    return True
+                if self.step >= s.train_fill:  # so every rank's replay was asked, and all give up together
+                    give_up_without_episodes("prefill", self.step - start, s.train_fill, self.replay.chunk, self.task)
+                return self.step >= s.steps
+
             self._run(Phase("prefill", self.random_agent, self._record + [self._lengths.add],
-                            self._periodic + [self._lengths.check],
-                            lambda: self.step >= s.steps or self._prefilled()))
+                            self._periodic + [self._lengths.check], done))
         if self.step < s.train_fill:  # `--steps` ended the prefill; the same run with more steps goes on with it
             return
         for _ in range(s.pretrain if self._replays_ready() else 0):
