@@ -29,6 +29,9 @@ class GoalAutoencoder(nn.Module):
         if e.dist != "onehot":
             raise ValueError(f"goal_encoder.dist must be onehot (discrete skills), got '{e.dist}'; "
                              "use the no_goal_ae preset for continuous goals")
+        if d.dist in ("onehot", "binary"):  # goals are real vectors (deter states)
+            raise ValueError(f"goal_decoder.dist must be a distribution over real vectors (mse, symlog or normal), "
+                             f"got '{d.dist}'")
         self.skill_shape = tuple(config.skill_shape)
         if len(self.skill_shape) != 2:
             raise ValueError(f"skill_shape must be [latents, classes], got {list(self.skill_shape)}")

@@ -131,3 +131,8 @@ def test_unknown_settings_are_rejected():
         make_ae(skill_shape=[64])
     with pytest.raises(ValueError, match="onehot"):
         make_ae(**{"goal_encoder.dist": "normal"})
+    for dist in ("onehot", "binary"):  # the decoder reconstructs real deter states
+        with pytest.raises(ValueError, match=f"goal_decoder.dist must be .* got '{dist}'"):
+            make_ae(**{"goal_decoder.dist": dist})
+    for dist in ("mse", "symlog", "normal"):
+        assert make_ae(**{"goal_decoder.dist": dist}).decode(torch.zeros(2, 8, 8)).shape == (2, D)
