@@ -2,8 +2,8 @@
 
 Every file the library writes goes through `atomic_write_bytes`: the data is
 written to a temporary file in the same folder, flushed to disk and renamed
-over the target, so a crash leaves either the old file or the new one, never a
-truncated one (only a `.<name>.<random>.tmp` leftover, which
+over the target, and the folder is synced, so a crash leaves either the old
+file or the new one, never a truncated one (only a `.<name>.<random>.tmp` leftover, which
 `remove_partial_writes` deletes on restart). Append-only files (metrics.jsonl)
 go through `append_bytes`, which cuts a failed append off again. A full disk
 or an unwritable folder raises `StorageError` naming the path. Checkpoints are
@@ -67,12 +67,26 @@ def atomic_write_bytes(path: str | pathlib.Path, data: bytes) -> None:
         finally:
             os.close(fd)
         os.replace(tmp, path)
+        _sync_directory(path.parent)  # the rename itself on the disk, before anything relies on it
     except OSError as error:
         _remove_quietly(tmp)
         raise StorageError(error.errno, f"cannot write {path}: {_reason(error)}") from error
     except BaseException:
         _remove_quietly(tmp)
         raise
+
+
+def _sync_directory(directory: pathlib.Path) -> None:
+    """fsync of a folder, which makes the renames in it durable; a file system that cannot sync a folder
+    (EINVAL, as some network file systems answer) is left as it is."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError as error:
+        if error.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+            raise
+    finally:
+        os.close(fd)
 
 
 def append_bytes(path: str | pathlib.Path, data: bytes) -> None:

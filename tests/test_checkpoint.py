@@ -1,6 +1,7 @@
 """Checkpoint folders: only finite states are written, every kind of unusable checkpoint falls back
 to an older one and is renamed aside, and rotation never deletes the newest usable checkpoint."""
 
+import pathlib
 import warnings
 
 import pytest
@@ -138,3 +139,36 @@ def test_running_out_of_memory_while_loading_is_raised_and_renames_nothing(tmp_p
 
 def test_an_empty_folder_has_no_checkpoint(tmp_path):
     assert ckpt.CheckpointDir(tmp_path / "none").load_latest(use=_fits) is None
+
+
+def test_the_folder_is_synced_after_the_rename_and_before_an_old_checkpoint_is_deleted(tmp_path, monkeypatch):
+    # A rename is durable only once its folder is fsynced: a power cut after the deletion of the old checkpoint
+    # must not leave neither the old nor the new one.
+    import os
+    folder = _folder(tmp_path, keep=1, steps=(10,))
+    events = []
+    real_fsync, real_replace, real_unlink = os.fsync, os.replace, os.unlink
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.path.isdir(f"/proc/self/fd/{fd}"))),
+                                                 real_fsync(fd))[1])
+    monkeypatch.setattr(os, "replace", lambda a, b: (events.append(("replace", pathlib.Path(b).name)),
+                                                     real_replace(a, b))[1])
+    monkeypatch.setattr(os, "unlink", lambda p: (events.append(("unlink", pathlib.Path(p).name)), real_unlink(p))[1])
+    folder.save(20, _state(20))
+    assert events == [("fsync", False), ("replace", "ckpt_000000000020.pt"), ("fsync", True),
+                      ("unlink", "ckpt_000000000010.pt")]
+    assert _names(folder) == ["ckpt_000000000020.pt"]
+
+
+def test_a_file_system_that_cannot_sync_a_folder_still_saves(tmp_path, monkeypatch):
+    import errno
+    import os
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        if os.path.isdir(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.EINVAL, "Invalid argument")
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    folder = _folder(tmp_path, keep=1, steps=(10, 20))
+    assert _names(folder) == ["ckpt_000000000020.pt"]
