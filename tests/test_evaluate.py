@@ -108,7 +108,7 @@ def test_eval_runs_on_the_threads_asked_for_and_refuses_a_negative_count(random_
     assert "--threads must be >= 0, got -1" in capsys.readouterr().err
 
 
-def test_dreamer_eval_with_an_older_checkpoint_another_task_and_video(dreamer_run):
+def test_dreamer_eval_with_an_older_checkpoint_another_task_and_video(dreamer_run, capsys):
     older = CheckpointDir(dreamer_run / "checkpoints").paths()[0]
     state = torch.load(older, weights_only=True)
     assert cli.main(["eval", "--logdir", str(dreamer_run), "--checkpoint", str(older), "--episodes", "2",
@@ -119,6 +119,15 @@ def test_dreamer_eval_with_an_older_checkpoint_another_task_and_video(dreamer_ru
     assert len(result["videos"]) == 2
     frames = iio.imread(result["videos"][0])
     assert frames.shape == (21, 64, 64, 3)  # reset + 20 steps, env frame only (Dreamer has no goal)
+    # A later evaluation into the same folder leaves none of the earlier one's videos behind.
+    mine = dreamer_run / "eval" / "my_notes.mp4"
+    mine.write_bytes(b"")
+    assert cli.main(["eval", "--logdir", str(dreamer_run), "--episodes", "1", "--video"]) == 0
+    assert summary(dreamer_run)["videos"] == [str(dreamer_run / "eval" / "episode_000.mp4")]
+    assert sorted(p.name for p in (dreamer_run / "eval").glob("*.mp4")) == ["episode_000.mp4", "my_notes.mp4"]
+    assert cli.main(["eval", "--logdir", str(dreamer_run), "--episodes", "1"]) == 0
+    assert sorted(p.name for p in (dreamer_run / "eval").glob("*.mp4")) == ["my_notes.mp4"]
+    assert "removed 1 videos of an earlier evaluation" in capsys.readouterr().out
 
 
 def test_director_eval_video_shows_the_goal_next_to_the_frame(tmp_path):

@@ -15,7 +15,8 @@ samples its goals, as in the reference, unless `--greedy-manager`
 Writes `DIR/summary.json` (default DIR = `X/eval`; returns, lengths, mean,
 std, checkpoint, step) and with `--video` one MP4 per episode,
 `DIR/episode_<i>.mp4`: the env frame, with the images the policy shows next
-to it (Director: the decoded goal). Writing inside X takes X's lock (director/lock.py),
+to it (Director: the decoded goal), removing the episode videos of an earlier
+evaluation in DIR. Writing inside X takes X's lock (director/lock.py),
 so that fails at once while a trainer runs there; with DIR outside X the run
 is only read (nothing renamed aside) and training may go on.
 """
@@ -26,6 +27,7 @@ import argparse
 import contextlib
 import json
 import pathlib
+import re
 import sys
 from typing import Any
 
@@ -258,6 +260,12 @@ def _evaluate(args: argparse.Namespace, device: torch.device, out: pathlib.Path,
             video = out / f"episode_{i:03d}.mp4"
             write_mp4(video, np.stack(episode["frames"]))
             videos.append(str(video))
+    # The folder holds one evaluation: the videos of an earlier one with more episodes (or with --video where
+    # this one has none) would pass for this one's.
+    stale = [p for p in sorted(out.glob("episode_*.mp4")) if re.fullmatch(r"episode_\d{3,}\.mp4", p.name)
+             and str(p) not in videos]
+    for path in stale:
+        path.unlink(missing_ok=True)
     summary = {
         "agent": config.agent, "task": config.task, "checkpoint": str(path), "step": step,
         "episodes": len(returns), "returns": returns, "lengths": lengths,
@@ -269,7 +277,8 @@ def _evaluate(args: argparse.Namespace, device: torch.device, out: pathlib.Path,
     print(f"[eval] {config.agent} on {config.task}, {path.name} (step {step:,}): "
           f"return {summary['mean']:.4g} ± {summary['std']:.4g} (mean ± std over {len(returns)} episodes), "
           f"length {summary['mean_length']:.4g}")
-    print(f"[eval] wrote {out / 'summary.json'}" + (f" and {len(videos)} videos" if videos else ""))
+    print(f"[eval] wrote {out / 'summary.json'}" + (f" and {len(videos)} videos" if videos else "")
+          + (f"; removed {len(stale)} videos of an earlier evaluation" if stale else ""))
     return summary
 
 
