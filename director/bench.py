@@ -439,7 +439,7 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
     peak["step_median"] = float(np.median(step_peaks))
     load_after = os.getloadavg()
     # Read before the memory-counted update: the profiler's records take memory too.
-    max_rss_gb = peak_resident_gib()
+    max_rss_gib = peak_resident_gib()
     held = held_tensor_bytes(agent)
     _, growth = peak_tensor_growth(lambda: agent.update(batch), device)
     achieved = flops["total"] / train["s_per_call"] / 1e9
@@ -463,10 +463,10 @@ def run(config, options: dict[str, Any], presets: list[str], overrides: dict[str
                     "precision_reason": agent.precision_reason, "compile": config.compile, "torch": torch.__version__,
                     "python": platform.python_version(), "load_avg_before": list(load_before),
                     "load_avg_after": list(load_after),
-                    "max_rss_gb": max_rss_gb,  # the peak resident memory of this process until then
+                    "max_rss_gib": max_rss_gib,  # the peak resident memory of this process until then
                     # The most bytes of tensors alive at once in an update: what the agent holds between
                     # updates plus the update's peak growth (gradients, activations, the batch).
-                    "tensor_peak_gb": (held + growth) / 2 ** 30},
+                    "tensor_peak_gib": (held + growth) / 2 ** 30},
         "train": {**train, "warmup": options["warmup"], "first_step_s": first_step, "s_per_step": train["s_per_call"],
                   "steps_per_s": train["calls_per_s"]},
         "policy": policy,
@@ -515,8 +515,8 @@ def format_table(r: dict[str, Any]) -> str:
                  if r["code"] else "not a git checkout"),
         ("params", ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in r["params"].items())),
         ("machine", f"{m['device']} ({gpu}{m['cpu']}), {m['threads']} thread(s), torch {m['torch']}, "
-                    f"load avg {load}, peak memory {m['max_rss_gb']:.1f} GiB resident, "
-                    f"{m['tensor_peak_gb']:.1f} GiB of tensors"),
+                    f"load avg {load}, peak memory {m['max_rss_gib']:.1f} GiB resident, "
+                    f"{m['tensor_peak_gib']:.1f} GiB of tensors"),
         ("precision", f"{'float32' if m['precision'] == '32' else m['precision']} "
                       f"(precision {m['precision_config']}: {m['precision_reason']})"),
         ("train step", f"{t['s_per_step']:.3f} s/step = {t['steps_per_s']:.3f} steps/s (mean of {t['count']} "

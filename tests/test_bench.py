@@ -169,10 +169,10 @@ def test_main_writes_the_figures_as_json(tmp_path, capsys, keep_threads):
     chosen, reason = resolve_precision("auto", torch.device("cpu"))
     assert machine["precision_config"] == "auto" and machine["precision"] == chosen
     assert machine["precision_reason"] == reason
-    assert machine["max_rss_gb"] > 0.1  # at least the agent and the batch
+    assert machine["max_rss_gib"] > 0.1  # at least the agent and the batch
     # the step's tensors include the weights and their Adam moments; resident memory includes them
     params = sum(result["params"].values())
-    assert 3 * 4 * params / 2 ** 30 < machine["tensor_peak_gb"] < machine["max_rss_gb"]
+    assert 3 * 4 * params / 2 ** 30 < machine["tensor_peak_gib"] < machine["max_rss_gib"]
     train, policy, flops = result["train"], result["policy"], result["flops"]
     assert train["count"] == 1 and train["steps_per_s"] == pytest.approx(1 / train["s_per_step"])
     assert policy["batch"] == 4 and policy["count"] >= 1
