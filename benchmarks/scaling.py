@@ -5,7 +5,7 @@
 Each world size trains a fresh run in a temporary logdir for `--steps` env steps (summed over all ranks),
 by default with the debug preset on Pin Pad Three and one env per rank (`--configs ...` and any other
 `--key value` are passed on to `director train` and replace those DEFAULTS). The figures come from the
-run's metrics.jsonl: the log intervals after the first one of training give env steps/s (their `fps`),
+run's metrics.jsonl: the log intervals after the first two of training give env steps/s (their `fps`),
 updates/s (the updates in them over their duration) and replayed rows/s (updates/s x batch_size x ranks:
 each rank samples its own batch).
 Updates per env step are the same at every world size (`train.train_every` counts the steps of all ranks),
@@ -50,7 +50,9 @@ def command(ranks: int, logdir: pathlib.Path, steps: int, device: str, extra: li
 
 
 def rates(records: list[dict], batch_size: int, ranks: int) -> dict[str, float]:
-    """Env steps/s, updates/s and replayed rows/s over the log intervals after the first one of training."""
+    """Env steps/s, updates/s and replayed rows/s over the log intervals that start at the second log record
+    with updates or later: left out are the interval in which training began (part prefill) and the first
+    whole one of training (the first updates' warm-up)."""
     training = [r for r in records if r.get("train/updates")]
     steps = updates = seconds = 0.0
     for before, after in zip(training[1:], training[2:]):
