@@ -167,7 +167,9 @@ class Replay:
     def _end_saved_unfinished(self) -> None:
         """Ends the unfinished episodes a checkpoint wrote before the run died (`save_unfinished`): each becomes
         an episode file ended at its newest step, newer than every other, as `end_unfinished` would have
-        written it; then its `unfinished/` file is removed. An unreadable one is skipped with a warning."""
+        written it, even when it is shorter than this replay's chunk (as other short files, it stays for a run
+        with a smaller chunk); then its `unfinished/` file is removed. An unreadable one is skipped with a
+        warning."""
         folder = self.directory / UNFINISHED
         if not folder.is_dir():
             return
@@ -184,13 +186,11 @@ class Replay:
                 warnings.warn(message, RuntimeWarning, stacklevel=3)
                 path.unlink(missing_ok=True)
                 continue
-            if length < self.chunk:
-                self.dropped_short += 1
-            elif nonfinite_keys(episode):
+            if nonfinite_keys(episode):
                 self.nonfinite_dropped += 1
-            else:
-                self._write(episode, length)  # load() below checks it as any other file
-                self.recovered_steps += length
+            else:  # load() below checks it as any other file, and leaves one shorter than the chunk on the disk
+                self._write(episode, length)
+                self.recovered_steps += length if length >= self.chunk else 0
             path.unlink()
 
     def add_episode(self, episode: dict[str, np.ndarray], what: str = "an episode") -> bool:

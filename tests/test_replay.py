@@ -178,6 +178,11 @@ def test_a_saved_unfinished_episode_that_is_short_or_not_finite_is_dropped_and_c
     assert reader.load() == (0, 0) and reader.recovered_steps == 0
     assert (reader.stats()["dropped_short"], reader.stats()["nonfinite_dropped"]) == (1, 1)
     assert not list((tmp_path / "unfinished").iterdir())
+    # The short one stays on the disk as an ended episode, like any short file, for a run with a smaller chunk.
+    smaller = Replay(tmp_path, capacity=100, chunk=2)
+    assert smaller.load() == (1, 3)
+    np.testing.assert_array_equal(smaller._episodes[0]["reward"], short["reward"])
+    assert smaller._episodes[0]["is_last"][-1]
 
 def test_log_keys_are_not_stored_and_episode_stacked_once():
     replay = Replay(None, capacity=10_000, chunk=4)
