@@ -56,6 +56,7 @@ def train(task: str | None = None, *, steps: int | None = None, agent: str | Non
             values["env.parallel"] = "none"
     files = [] if config is None else [config]
     run_config, run_logdir = resolve.resolve_run(configs or (), values, files)
+    _check_env_fn(run_config, env_fn)
     print(f"[train] agent {run_config.agent}, task {run_config.task}, logdir {run_logdir}")
     build.train(run_config, env_fn=env_fn)  # writes config.yaml once the run is built
     return run_logdir
@@ -72,7 +73,16 @@ def load(logdir: str | pathlib.Path, checkpoint: str | pathlib.Path | None = Non
     torch_device = resolve_device(device)
     logdir, checkpoint = pathlib.Path(logdir), pathlib.Path(checkpoint) if checkpoint else None
     config = run_config(logdir, checkpoint).update({"device": str(torch_device)}, source="director.load")
+    _check_env_fn(config, env_fn)
     return TrainedAgent(config, logdir, checkpoint, torch_device, env_fn)
+
+
+def _check_env_fn(config: cfg.Config, env_fn) -> None:
+    """An `env_fn` builds the env of a `custom:` task only (docs/custom_envs.md); with another task the registry
+    builds it, and the env_fn would reach that suite's maker as an option it does not take."""
+    if env_fn is not None and not config.task.startswith("custom:"):
+        raise cfg.ConfigError(f"env_fn builds the env of a custom: task, and this run's task is '{config.task}', "
+                              "which director builds itself; pass either a task or an env_fn")
 
 
 def reads_reward(config: cfg.Config) -> bool:
@@ -139,6 +149,10 @@ class TrainedAgent:
         """
         from director.run.build import make_driver
         from director.run.evaluate import run_episodes, split_quota
+        # As `director eval --episodes`: no episode to play would wait for ever (a negative count) or return
+        # the mean of nothing.
+        if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+            raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
         seed = self.config.seed + 1 if seed is None else seed
         config = self.config.update({"env.parallel": "none", "seed": seed}, source="evaluate")
         driver = make_driver(config, amount=len([q for q in split_quota(episodes, config.env.amount) if q]),

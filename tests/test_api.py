@@ -104,3 +104,24 @@ def test_load_of_a_run_without_checkpoints_says_how_to_name_one(tmp_path):
 
     with pytest.raises(CheckpointError, match=r"no checkpoint in .*`checkpoint=` of director.load"):
         director.load(tmp_path)
+
+
+@pytest.mark.parametrize("episodes", [0, -1, 2.5])
+def test_evaluate_refuses_a_count_of_episodes_it_cannot_play(episodes):
+    # Before any env is built: -1 played no episode and waited for ever, 0 returned a NaN mean.
+    with pytest.raises(ValueError, match="episodes must be an integer >= 1"):
+        director.TrainedAgent.evaluate(object(), episodes=episodes)
+
+
+def test_an_env_fn_with_a_task_of_the_registry_is_refused_before_any_work(tmp_path):
+    # It reached the suite's maker as an option the maker does not take ("takes no env option env_fn").
+    from director import config as cfg
+    from director.config import ConfigError
+
+    with pytest.raises(ConfigError, match="env_fn builds the env of a custom: task.*'pinpad_three'"):
+        director.train("pinpad_three", env_fn=Shuttle, steps=100, configs=["debug"], logdir=tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    config = cfg.build(["debug"], {"task": "gym:CartPole-v1", "logdir": str(tmp_path / "gym")})
+    config.save(tmp_path / "gym" / "config.yaml")
+    with pytest.raises(ConfigError, match="'gym:CartPole-v1', which director builds itself"):
+        director.load(tmp_path / "gym", env_fn=Shuttle)  # act ignored it, evaluate failed on it
