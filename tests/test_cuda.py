@@ -70,5 +70,8 @@ def test_a_few_train_steps_on_the_device_match_the_cpu(agent_name, precision):
             assert optimised and all(torch.isfinite(torch.as_tensor(v)).all() for v in optimised), name
             losses[name].append(float(metrics["model_loss"]))
     torch.testing.assert_close(torch.tensor(losses["dev"]), torch.tensor(losses["cpu"]), rtol=0.02, atol=0)
-    assert losses["dev"][-1] < losses["dev"][0]  # the model learns on the device too
+    # The model learns on the device too. Measured on the CPU: the two updates (lr 1e-4) lower the model loss
+    # by about 1.5%; with every learning rate 0 it moved by under 0.2% (the director's fell 0.15%, so a
+    # bare `<` passed with no learning), and the rtol above is wider than either.
+    assert losses["dev"][-1] < 0.995 * losses["dev"][0]
     assert all(p.device.type == torch.device(DEVICE).type for p in dev.nets.parameters())

@@ -153,16 +153,15 @@ def test_worker_learns_to_reach_goals_it_is_given():
     assert np.mean(rates[-20:]) > 0.8
 
 
-def test_manager_learns_to_choose_the_rewarding_goal():
-    """Component level: `Director.update_behavior` in the exact dynamics of a 5-cell corridor with reward
-    in the right end cell, from the centre cell. Codes have one 2-way latent, and the goal autoencoder is
-    first trained (its own `train_step`) on the two end cells and then held fixed, so the manager chooses
-    between two goals two steps away; the worker learns alongside. The manager's entropy target is 0.1:
-    the reference's 0.5 holds a 2-way choice near p = 0.89, and the manager oscillated around it. Measured:
-    the manager's probability of the code that decodes to the rewarding end 0.57 before training and
-    0.985 after 100 updates (seeds 1-3: 0.17-0.38 before, 0.98-0.99 after). About 3 s."""
+def rewarding_code_probability(reward_x: int, updates: int = 100) -> tuple[float, float]:
+    """`Director.update_behavior` in the exact dynamics of a 5-cell corridor with reward in the end cell x =
+    `reward_x`, from the centre cell. Codes have one 2-way latent, and the goal autoencoder is first trained
+    (its own `train_step`) on the two end cells and then held fixed, so the manager chooses between two goals
+    two steps away; the worker learns alongside. Returns the manager's probability of the code that decodes
+    to the rewarding end, before and after `updates` updates. The networks' initialisation does not depend
+    on `reward_x`."""
     width = 5
-    agent = grid_director(width, 1, reward_cell=(width - 1, 0), skill_shape=[1, 2], manager_actent=0.1,
+    agent = grid_director(width, 1, reward_cell=(reward_x, 0), skill_shape=[1, 2], manager_actent=0.1,
                           manager_rews={"extr": 1.0, "expl": 0.0, "goal": 0.0}, **{"actent.target": 0.2})
     ends = agent.wm.state(torch.tensor([[0, 0], [width - 1, 0]]))["deter"]
     for _ in range(200):
@@ -172,15 +171,29 @@ def test_manager_learns_to_choose_the_rewarding_goal():
         goals = agent.goal_ae.decode(torch.eye(2)[:, None])  # the two codes [2, 1, 2] -> goals
     right = int(((goals - ends[1]) ** 2).sum(-1).argmin())
     torch.testing.assert_close(goals[[1 - right, right]], ends, atol=0.1, rtol=0)  # one code per end
+    rewarding = right if reward_x == width - 1 else 1 - right
     centre = agent.wm.state(torch.tensor([width // 2, 0]).expand(4, 16, 2))
 
-    def p_right():
+    def probability():
         with torch.no_grad():
-            return agent.manager.policy({k: v[0, 0] for k, v in centre.items()}).probs[0, right].item()
+            return agent.manager.policy({k: v[0, 0] for k, v in centre.items()}).probs[0, rewarding].item()
 
-    before = p_right()
-    for _ in range(100):
+    before = probability()
+    for _ in range(updates):
         agent.update_behavior(centre, {"is_terminal": torch.zeros(4, 16)})
-    assert before < 0.75
-    assert p_right() > 0.9
+    return before, probability()
 
+
+def test_manager_learns_to_choose_the_rewarding_goal():
+    """Component level: `rewarding_code_probability` with the reward at the right end, then, from the same
+    initialisation, at the left end. Both are needed: without any reward the manager still settles on one
+    code within 100 updates, for this seed the right one (0.57 -> 0.96), so the right end alone would pass
+    with no reward learned. The manager's
+    entropy target is 0.1: the reference's 0.5 holds a 2-way choice near p = 0.89, and the manager
+    oscillated around it. Measured: the rewarding code's probability 0.57 -> 0.985 with the reward on the
+    right, 0.43 -> 0.992 with it on the left (seeds 1-3, right: 0.17-0.38 before, 0.98-0.99 after). About
+    6 s."""
+    for reward_x in (4, 0):
+        before, after = rewarding_code_probability(reward_x)
+        assert before < 0.75, reward_x
+        assert after > 0.9, reward_x
