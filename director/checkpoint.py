@@ -76,17 +76,22 @@ def atomic_write_bytes(path: str | pathlib.Path, data: bytes) -> None:
         raise
 
 
-def _sync_directory(directory: pathlib.Path) -> None:
-    """fsync of a folder, which makes the renames in it durable; a file system that cannot sync a folder
-    (EINVAL, as some network file systems answer) is left as it is."""
-    fd = os.open(directory, os.O_RDONLY)
+def _fsync(path: str | pathlib.Path, tolerate: tuple[int, ...] = ()) -> None:
+    """fsync of a file or folder by its path; an OSError whose errno is in `tolerate` is ignored."""
+    fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     except OSError as error:
-        if error.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF):
+        if error.errno not in tolerate:
             raise
     finally:
         os.close(fd)
+
+
+def _sync_directory(directory: pathlib.Path) -> None:
+    """fsync of a folder, which makes the renames in it durable; a file system that cannot sync a folder
+    (EINVAL, as some network file systems answer) is left as it is."""
+    _fsync(directory, tolerate=(errno.EINVAL, errno.ENOTSUP, errno.EBADF))
 
 
 def append_bytes(path: str | pathlib.Path, data: bytes) -> None:
@@ -118,11 +123,7 @@ def sync_file(path: str | pathlib.Path | None) -> None:
     if path is None or not os.path.exists(path):
         return
     try:
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        _fsync(path)
     except OSError as error:
         raise StorageError(error.errno, f"cannot sync {path}: {_reason(error)}") from error
 
