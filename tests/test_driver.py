@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from director.envs import EnvError, make_env
-from director.run.driver import ActionSpace, Driver, EnvCrashed
+from director.run.driver import ActionSpace, Driver, EnvCrashed, EnvFailed
 
 
 class EchoEnv(gym.Env):
@@ -121,3 +121,33 @@ def test_env_that_cannot_be_built_raises_its_env_error_in_the_parent(parallel):
     with pytest.raises(EnvError, match="install the nope extra") as raised:
         Driver([make_unbuildable_env] * 2, parallel=parallel)
     assert "Traceback" not in str(raised.value)
+
+
+class LogValueEnv(EchoEnv):
+    """EchoEnv whose steps log `value` as `log_score`."""
+
+    def __init__(self, value):
+        super().__init__(length=5)
+        self.value = value
+
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = super().step(action)
+        return obs, reward, terminated, truncated, {"log_score": self.value}
+
+
+@pytest.mark.parametrize("value", ["high", [1.0, 2.0], None])
+def test_a_log_value_that_is_not_one_number_fails_naming_its_key(value):
+    with Driver([functools.partial(LogValueEnv, value)], parallel=False) as driver:
+        with pytest.raises(EnvFailed, match=r"info\['log_score'\] is .*must be one number"):
+            driver(fixed_policy, steps=3)
+
+
+@pytest.mark.parametrize("value", [7, np.array([2.5]), True])
+def test_a_log_value_of_one_number_is_a_float32_scalar(value):
+    seen = []
+    with Driver([functools.partial(LogValueEnv, value)], parallel=False) as driver:
+        driver.on_step(lambda t, i: seen.append(t))
+        driver(fixed_policy, steps=3)
+    logged = [t["log_score"] for t in seen if "log_score" in t]
+    assert logged and all(v.dtype == np.float32 and v.shape == () and v == float(np.asarray(value).item())
+                          for v in logged)

@@ -32,8 +32,20 @@ def observation(obs: dict, reward: float, first: bool, last: bool, terminal: boo
     out["is_terminal"] = np.bool_(terminal)
     for key, value in (info or {}).items():
         if key.startswith("log_"):
-            out[key] = np.float32(value)
+            out[key] = log_value(key, value)
     return out
+
+
+def log_value(key: str, value: Any) -> np.float32:
+    """An info `log_*` value as the one float32 number it must be; EnvError naming the key otherwise."""
+    try:
+        array = None if value is None else np.asarray(value, np.float32)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.size != 1:
+        raise EnvError(f"info[{key!r}] is {value!r:.60}: a `log_*` info value must be one number "
+                       "(it is logged per episode; rename the key if it is not meant for the log)")
+    return array.reshape(())[()]
 
 
 class EnvRunner:
