@@ -149,14 +149,10 @@ class TrainedAgent:
         """
         from director.run.build import make_driver
         from director.run.evaluate import run_episodes, split_quota
-        # As `director eval --episodes`: no episode to play would wait for ever (a negative count) or return
-        # the mean of nothing.
-        if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
-            raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
         seed = self.config.seed + 1 if seed is None else seed
         config = self.config.update({"env.parallel": "none", "seed": seed}, source="evaluate")
-        driver = make_driver(config, amount=len([q for q in split_quota(episodes, config.env.amount) if q]),
-                             env_fn=self.env_fn)
+        quotas = split_quota(episodes, config.env.amount)  # ValueError for a count it cannot play, before any env
+        driver = make_driver(config, amount=len([q for q in quotas if q]), env_fn=self.env_fn)
         try:
             played = run_episodes(self.agent, driver, episodes, None, seed)
         finally:

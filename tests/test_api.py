@@ -1,6 +1,7 @@
 """The Python API (director/api.py): train -> load -> act on the env's own observations -> evaluate."""
 
 import json
+import types
 
 import gymnasium as gym
 import numpy as np
@@ -110,7 +111,9 @@ def test_load_of_a_run_without_checkpoints_says_how_to_name_one(tmp_path):
 def test_evaluate_refuses_a_count_of_episodes_it_cannot_play(episodes):
     # Before any env is built: -1 played no episode and waited for ever, 0 returned a NaN mean.
     with pytest.raises(ValueError, match="episodes must be an integer >= 1"):
-        director.TrainedAgent.evaluate(object(), episodes=episodes)
+        from director import config as cfg
+        unbuilt = types.SimpleNamespace(config=cfg.defaults(), env_fn=None, agent=None)  # no env, no agent
+        director.TrainedAgent.evaluate(unbuilt, episodes=episodes)
 
 
 def test_an_env_fn_with_a_task_of_the_registry_is_refused_before_any_work(tmp_path):

@@ -196,3 +196,10 @@ def test_eval_on_a_task_of_other_spaces_says_that_the_task_is_the_cause(pendulum
     assert cli.main(["eval", "--logdir", str(dreamer_run), "--task", "gym:CartPole-v1"]) == 2  # no image key
     err = capsys.readouterr().err
     assert "cannot build the dreamer agent" in err and "the run was trained on pinpad_three, and --task" in err
+
+
+@pytest.mark.parametrize("episodes", [0, -3, 2.5, True])
+def test_split_quota_refuses_a_count_it_cannot_play(episodes):
+    # `run_episodes` collects until every quota is met: a negative quota would never be, zero gives no mean.
+    with pytest.raises(ValueError, match="episodes must be an integer >= 1"):
+        split_quota(episodes, 2)

@@ -84,7 +84,13 @@ class EpisodeCollector:
 
 
 def split_quota(episodes: int, envs: int) -> list[int]:
-    """Episodes per env: as even as possible, the first envs take the remainder."""
+    """Episodes per env: as even as possible, the first envs take the remainder.
+
+    No episode to play (or a negative count) would make the collector wait for ever, and a mean over
+    nothing: ValueError.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     return [episodes // envs + (i < episodes % envs) for i in range(envs)]
 
 
