@@ -72,6 +72,15 @@ def test_resets_are_seeded_from_the_env_rng(lab):
     assert lab.INSTANCES[0].resets[-1][1] == seeds[0]
 
 
+def test_a_seed_outside_32_bits_is_taken_modulo_2_to_the_32_as_resets_take_it(lab):
+    # np.random.RandomState accepts [0, 2**32) only; a run's seeds may be larger.
+    env = dmlab.make("dmlab_rooms_watermaze", seed=2**40 + 7)
+    env.reset()
+    env.reset(seed=2**40 + 7)
+    first, again = (seed for _, seed in lab.INSTANCES[0].resets)
+    assert first == again == np.random.RandomState(7).randint(0, 2**31 - 1)
+
+
 def test_modes_choose_train_and_held_out_levels(lab):
     assert dmlab.level_path("rooms_collect_good_objects_test", "train") == (
         "contributed/dmlab30/rooms_collect_good_objects_train")

@@ -92,7 +92,7 @@ class DMLab(gym.Env):
         order = [ACTION_NAMES.index(name) for name in names]  # engine order -> our column
         self._actions = np.array([[action[i] for i in order] for action in IMPALA_ACTIONS], np.intc)
         self._repeat, self._episodic = int(repeat), bool(episodic)
-        self._random = np.random.RandomState(seed)
+        self._random = np.random.RandomState(None if seed is None else int(seed) % 2**32)  # as `reset(seed=)`
         self._image = np.zeros((height, width, 3), np.uint8)
         self.observation_space = gym.spaces.Dict({"image": image_space((height, width), 3)})
         self.action_space = gym.spaces.Discrete(len(IMPALA_ACTIONS))
