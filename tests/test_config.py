@@ -181,6 +181,13 @@ def test_intervals_include_and_exclude_their_ends_and_refuse_inf_and_nan():
         cfg.check_ranges(cfg.build(["debug"], {"rssm.deter": 0}))
 
 
+def test_a_seed_that_a_generator_would_refuse_is_a_config_error():
+    # torch.manual_seed raised "Overflow when unpacking long long" at build for seeds of 2**64 and more.
+    cfg.check_ranges(cfg.build(["debug"], {"seed": 2**32 - 1}))
+    with pytest.raises(cfg.ConfigError, match=r"seed=18446744073709551616 is out of range"):
+        cfg.check_ranges(cfg.build(["debug"], {"seed": 2**64}))
+
+
 def test_ranges_is_not_a_preset():
     with pytest.raises(cfg.ConfigError, match="unknown preset 'ranges'"):
         cfg.build(["ranges"])
