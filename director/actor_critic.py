@@ -104,7 +104,8 @@ class VFunction(nn.Module):
         inputs = (network_inputs(traj, self.inputs) if inputs is None else inputs).detach()
         ret, base = self.return_and_baseline(traj, inputs)
         dist = self.net(inputs[:-1])
-        loss = -(dist.log_prob(ret) * traj["weight"][:-1]).mean()
+        # sg(R): without a slow target the returns come from this very net and would carry its gradient.
+        loss = -(dist.log_prob(ret.detach()) * traj["weight"][:-1]).mean()
         metrics = self.opt.step(loss)
         copied = self._update_slow()
         reward = traj[f"reward_{self.name}"]

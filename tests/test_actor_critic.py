@@ -121,6 +121,22 @@ def test_critic_regresses_symlog_return_weighted():
     assert {id(p) for p in critic.opt.params} == {id(p) for p in critic.net.parameters()}
 
 
+def test_the_critic_regresses_a_stop_gradient_return_without_a_slow_target():
+    """Eq. 11 as algorithm.md §7.1 writes it: the critic regresses symlog(sg(R_t)). With `slow_target: false`
+    the returns come from the online net itself; its gradient must still be the one towards fixed targets."""
+    critic = make_critic(make_config(slow_target=False))
+    traj = toy_traj(seed=8)
+    before = copy.deepcopy(critic.net)
+    critic.train_step(traj)
+    with torch.no_grad():
+        ret = hand_lambda_return(traj["reward_extr"], before(traj["deter"]).mean, traj["cont"])
+    pred = before(traj["deter"][:-1]).pred
+    expected = (traj["weight"][:-1] * (pred - symlog(ret)) ** 2).mean()
+    grads = torch.autograd.grad(expected, list(before.parameters()))
+    for param, grad in zip(critic.net.parameters(), grads):
+        torch.testing.assert_close(param.grad, grad)
+
+
 def test_slow_critic_copy_schedule():
     critic = make_critic()
     traj = toy_traj(seed=2)
@@ -275,6 +291,28 @@ def test_backprop_updates_move_the_actions_towards_higher_reward():
         action = ac.policy({"deter": traj["deter"]}).rsample()
         ac.update({**traj, "action": action, "reward_extr": -(action[:-1] ** 2).sum(-1)})
     assert energy() < 0.4 * before, (before, energy())
+
+
+def test_the_entropy_bonus_of_a_backprop_actor_reads_the_stop_gradient_state():
+    """Eq. 12 as algorithm.md §7.2 writes it: the bonus is η·H[π(· | sg(s_t))]. A backprop worker's states depend
+    on its own actions, and the bonus's gradient must still be the one at states held fixed."""
+    config = make_config(**{"actent.impl": "fixed", "actent.scale": 1.0})  # the same η at both calls
+    ac = make_ac((2,), discrete=False, grad="backprop", config=config)
+    traj = toy_traj((2,), discrete=False, seed=7)
+    action = ac.policy({"deter": traj["deter"]}).rsample()
+    moved = traj["deter"][1:] + action[:-1].sum(-1, keepdim=True)  # s_{t+1} depends on a_t
+    live = {**traj, "action": action, "deter": torch.cat([traj["deter"][:1], moved], 0)}
+    fixed = {k: v.detach() for k, v in live.items()}
+    no_advantage = torch.zeros(L, N)  # the loss is then the entropy bonus alone
+    params = list(ac.actor.parameters())
+
+    def grads(traj):  # the mean's layer gets no gradient from the entropy at fixed states: zeros
+        found = torch.autograd.grad(ac._actor_loss(traj, no_advantage)[0], params, allow_unused=True)
+        return [torch.zeros_like(p) if g is None else g for p, g in zip(params, found)]
+    grads_live, grads_fixed = grads(live), grads(fixed)
+    assert any(g.abs().sum() > 0 for g in grads_fixed)
+    for live_grad, fixed_grad in zip(grads_live, grads_fixed):
+        torch.testing.assert_close(live_grad, fixed_grad)
 
 
 # --------------------------------------------------------------------------- entropy
