@@ -176,3 +176,25 @@ def test_sample_onehot_never_draws_a_class_of_probability_zero_at_the_ends_of_th
     ends = torch.tensor([[0.0], [0.5], [1.0 - 2.0 ** -24]])  # the least, a boundary, the greatest torch.rand gives
     monkeypatch.setattr(torch, "rand", lambda *shape, device=None: ends)
     assert dists.sample_onehot(probs).argmax(-1).tolist() == [1, 2, 2]
+
+
+def test_sample_onehot_stays_in_range_when_the_cumulative_sum_rounds_below_the_uniform(monkeypatch):
+    # Float32 probabilities may sum to a little less than the largest uniform torch.rand gives (1 − 2⁻²⁴):
+    # no cumulative sum then exceeds u, and the index must still name the last class, not one past it.
+    probs = torch.tensor([[0.5, 0.4999999]])
+    assert probs.cumsum(-1)[0, -1] < 1.0 - 2.0**-24
+    monkeypatch.setattr(torch, "rand", lambda *shape, device=None: torch.tensor([[1.0 - 2.0**-24]]))
+    torch.testing.assert_close(dists.sample_onehot(probs), torch.tensor([[0.0, 1.0]]))
+
+
+def test_normal_head_takes_its_mean_from_the_output_layer_and_its_std_from_the_std_layer():
+    """algorithm.md §1.1 `normal`: mean tanh(x̂) of the output layer, std (max − min)·σ(ŝ) + min of the second."""
+    head = dists.DistHead(3, (2,), "normal", minstd=0.1, maxstd=1.0)
+    with torch.no_grad():
+        head.out.weight.zero_()
+        head.out.bias.copy_(torch.tensor([0.5, -1.0]))
+        head.std_layer.weight.zero_()
+        head.std_layer.bias.copy_(torch.tensor([0.0, 2.0]))
+    dist = head(torch.randn(4, 3))
+    torch.testing.assert_close(dist.mean, torch.tanh(torch.tensor([0.5, -1.0])).expand(4, 2))
+    torch.testing.assert_close(dist.std, (0.9 * torch.sigmoid(torch.tensor([0.0, 2.0])) + 0.1).expand(4, 2))

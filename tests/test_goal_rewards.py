@@ -130,3 +130,21 @@ def test_normed_encoder_rewards_are_best_when_the_encoder_is_sure_of_the_skill(n
     torch.testing.assert_close(gr.goal_reward(name, goal, deter, skills(1), sure), torch.full((H, N), at_the_skill),
                                atol=1e-4, rtol=0)
     assert (gr.goal_reward(name, goal, deter, skills(0), sure) < at_the_skill - 0.1).all()  # sure of another skill
+
+
+def test_encoder_rewards_score_the_skill_in_use_at_each_arrival():
+    """Entry t − 1 is the reward for arriving at s_t (algorithm.md §5), so it scores skill_t: skills that change
+    every step, and a known q(z | g). enc_normed_squared is −mean over latents × classes of (p − z)², divided
+    by ‖p‖² = Σ p² (a mean, where enc_normed_cos sums)."""
+    probs = torch.tensor([[0.5, 0.3, 0.2], [0.1, 0.6, 0.3]])
+    encoder = KnownEncoder(probs)
+    goal, deter = torch.randn(H + 1, N, 4), torch.randn(H + 1, N, 4)
+    index = torch.arange(H + 1) % 3  # the class of skill_t, in both latents
+    skill = torch.nn.functional.one_hot(index[:, None, None].expand(H + 1, N, 2), 3).float()
+    logprob = gr.goal_reward("enclogprob", goal, deter, skill, encoder)
+    expected = probs.log()[0, index[1:]] + probs.log()[1, index[1:]]  # [H]
+    torch.testing.assert_close(logprob, expected[:, None].expand(H, N))
+    code = skill[1:, 0]  # [H, 2, 3]
+    expected = -((probs - code) ** 2).mean((-2, -1)) / probs.square().sum()
+    squared = gr.goal_reward("enc_normed_squared", goal, deter, skill, encoder)
+    torch.testing.assert_close(squared, expected[:, None].expand(H, N))

@@ -207,6 +207,39 @@ def test_the_update_leaves_the_world_model_to_its_own_loss():
     assert any(not torch.equal(a, b) for a, b in zip(before, after_wm))
 
 
+def test_diagnostics_score_each_segments_own_goal_at_its_end_and_the_new_goal_at_the_last_state():
+    """algorithm.md §8 step 7 on a hand-made trajectory (H = 16, K = 8, one-hot states and goals e_i):
+    `goal_reach_rate` compares the goal a segment pursued, goal_{end−1}, with the state at its end;
+    `success_manager` reads the last goal reward, of the goal just drawn at s_16; `skill_usage` is the entropy
+    of the skills chosen at t = 0."""
+    agent = make_director()
+    e = torch.eye(agent.config.rssm.deter)
+    goal = torch.stack([torch.cat([e[0].expand(8, -1), e[1].expand(8, -1), e[i][None]]) for i in (2, 1)], 1)
+    deter = e[5].expand(17, 2, -1).clone()
+    deter[8] = torch.stack([e[0], -e[0]])  # segment 0: reached by trajectory 0 only
+    deter[16] = e[1]  # segment 1: reached by both; trajectory 1's new goal at s_16 is where it stands
+    skill = torch.zeros(17, 2, 8, 8)
+    skill[:, 0, :, 0] = 1.0
+    skill[0, 1, :, 1] = 1.0  # the two trajectories start with different skills ...
+    skill[1:, 1, :, 0] = 1.0  # ... and end with the same
+    traj = {"goal": goal, "deter": deter, "skill": skill,
+            "reward_goal": gr.goal_reward("cosine_max", goal, deter)}
+    metrics = agent.diagnostics(traj)
+    assert metrics["goal_reach_rate"].item() == pytest.approx(3 / 4)
+    assert metrics["success_manager"].item() == pytest.approx(1 / 2)
+    assert metrics["skill_usage"].item() == pytest.approx(math.log(2), rel=1e-5)
+
+
+def test_a_delta_manager_proposes_goals_relative_to_the_state():
+    # algorithm.md §3: with `manager_delta` the goal is g = h_t + dec(z).
+    agent = make_director(manager_delta=True)
+    deter = torch.tanh(torch.randn(3, agent.config.rssm.deter) * 3)
+    latent = {"deter": deter, "stoch": agent.wm.rssm.get_stoch(deter)}
+    with torch.no_grad():
+        skill, goal = agent._propose(latent)
+        torch.testing.assert_close(goal, deter + agent.goal_ae.decode(skill))
+
+
 PRESETS = ["no_goal_ae", "goal_reward_cosine_max", "goal_reward_inner", "goal_reward_inner_normed",
            "goal_reward_l2", "expl_manager", "expl_worker", "expl_both", "expl_none", "worker_task_reward"]
 

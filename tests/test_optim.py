@@ -150,6 +150,19 @@ def test_nonfinite_loss_or_gradient_skips_the_update_and_counts():
     assert (opt.skipped, opt.steps) == (0, 1)
 
 
+def test_an_infinite_loss_with_finite_gradients_skips_the_update():
+    """algorithm.md §1.6: a non-finite loss skips the whole update even where its gradients are finite
+    (here an infinite constant term, whose gradient is zero)."""
+    model = Toy()
+    opt = Optimizer("model", model, lr=1e-1, wd=1.0)
+    before = copy.deepcopy(model.state_dict())
+    metrics = opt.step(_loss(model, torch.randn(8, 4)) + torch.tensor(float("inf")))
+    assert torch.isfinite(metrics["model_grad_norm"]) and metrics["model_grad_overflow"].item() == 1.0
+    assert (opt.skipped, opt.steps) == (1, 0) and not opt.opt.state
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key]), key
+
+
 def test_gradients_reach_only_the_optimizers_parameters():
     actor, world = nn.Linear(3, 2), nn.Linear(3, 3)
     opt = Optimizer("actor", actor, lr=1e-3)
@@ -312,6 +325,12 @@ def test_autoadapt_prop_and_fixed():
     assert fixed.scale.item() == pytest.approx(3e-3) and loss.item() == pytest.approx(0.3)
     with pytest.raises(ValueError, match="known: mult, prop, fixed"):
         AutoAdapt(impl="adaptive")
+    # An inverse `prop` scale moves against the regulariser: it shrinks above the target and grows below it.
+    inverse = AutoAdapt((), target=1.0, min=0.0, max=5.0, vel=0.5, impl="prop", inverse=True)
+    inverse(torch.tensor([2.0]))
+    assert inverse.scale.item() == pytest.approx(1.0 - 0.5 * 1.0)
+    inverse(torch.tensor([0.0]))
+    assert inverse.scale.item() == pytest.approx(0.5 + 0.5 * 1.0)
 
 
 def test_autoadapt_scale_is_a_buffer():

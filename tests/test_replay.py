@@ -234,6 +234,17 @@ def test_end_chunk_is_boosted_to_chunk_plus_one_over_length_plus_one():
     assert np.all(np.abs(others - 1 / (length + 1)) < 0.006)
 
 
+def test_each_chunk_starts_anywhere_in_its_own_episode():
+    # algorithm.md §9.1: the start is drawn from the chosen episode's own length L, so every start in [0, L − T]
+    # occurs for a short and for a long episode alike (the long one's last chunks included).
+    replay = Replay(None, capacity=10_000, chunk=4, seed=7)
+    replay.add_episode(make_episode(6, tag=1))
+    replay.add_episode(make_episode(30, tag=2))
+    tags, starts = (np.concatenate(parts) for parts in zip(*[decode(replay.sample(100)) for _ in range(20)]))
+    assert set(starts[tags == 1].tolist()) == set(range(6 - 4 + 1))
+    assert set(starts[tags == 2].tolist()) == set(range(30 - 4 + 1))
+
+
 def test_prio_starts_boosts_the_first_chunk():
     length, chunk, draws = 40, 8, 20_000
     replay = Replay(None, capacity=10_000, chunk=chunk, seed=6, prio_starts=1.0, prio_ends=0.0)

@@ -85,3 +85,62 @@ def test_abstract_traj_rewards_cont_and_discount():
     # One manager step is discounted once by γ.
     expected_w = torch.cumprod(0.99 * out["cont"], 0) / 0.99
     assert torch.allclose(out["weight"], expected_w)
+
+
+def col(values):
+    """A [time, N = 1] tensor of one trajectory's values."""
+    return torch.tensor(values)[:, None]
+
+
+def test_the_worked_example_of_algorithm_md_section_6():
+    """docs/algorithm.md §6, H = 4, K = 2, one trajectory, written out entry by entry.
+
+    Unlike `hand_traj`, the start's continuation c_0 is not 1, so the tables pin where c_0 enters: the first
+    weight of segment 0 and of the manager, and the manager's first reward and continuation.
+    """
+    g = 0.9
+    c = [0.5, 0.9, 0.8, 0.7, 0.6]  # c_0 .. c_4
+    r = [1.0, 2.0, 3.0, 4.0]  # r_1 .. r_4, the reward for arriving at s_1 .. s_4
+    A, B, C = 100.0, 200.0, 300.0
+    traj = {
+        "deter": col([0.0, 1.0, 2.0, 3.0, 4.0])[..., None],  # s_t = t
+        "goal": col([A, A, B, B, C])[..., None],
+        "skill": col([A, A, B, B, C])[..., None],
+        "action": col([10.0, 11.0, 12.0, 13.0, 14.0])[..., None],
+        "cont": col(c),
+        "weight": cumulative_weight(col(c), g),
+        "reward_extr": col(r),
+    }
+    worker = split_traj(traj, 2, g)
+    assert worker["deter"][..., 0].T.tolist() == [[0.0, 1.0, 2.0], [2.0, 3.0, 4.0]]
+    assert worker["reward_extr"].T.tolist() == [[1.0, 2.0], [3.0, 4.0]]
+    assert worker["goal"][..., 0].T.tolist() == [[A, A, A], [B, B, B]]  # the bootstrap goal is the segment's
+    expected = [[c[0], g * c[0] * c[1], g**2 * c[0] * c[1] * c[2]],
+                [c[2], g * c[2] * c[3], g**2 * c[2] * c[3] * c[4]]]  # each segment restarts (§10)
+    torch.testing.assert_close(worker["weight"].T, torch.tensor(expected))
+
+    manager = abstract_traj(traj, 2, g)
+    assert manager["deter"][:, 0, 0].tolist() == [0.0, 2.0, 4.0]
+    assert manager["action"][:, 0, 0].tolist() == [A, B, C]
+    torch.testing.assert_close(manager["reward_extr"][:, 0], torch.tensor([
+        (c[0] * r[0] + c[0] * c[1] * r[1]) / 2,
+        (c[2] * r[2] + c[2] * c[3] * r[3]) / 2]))
+    torch.testing.assert_close(manager["cont"][:, 0], torch.tensor([c[0], c[1] * c[2], c[3] * c[4]]))
+    torch.testing.assert_close(manager["weight"][:, 0], torch.tensor([
+        c[0], g * c[0] * c[1] * c[2], g**2 * c[0] * c[1] * c[2] * c[3] * c[4]]))
+
+
+def test_a_terminal_start_weighs_nothing_in_the_managers_view_or_the_workers_first_segment():
+    """cont_0 = 1 − is_terminal of the start (algorithm.md §4): imagined from a terminal state, a trajectory
+    has zero weight at every manager step and in segment 0, and the manager's first reward is 0. Segment 1
+    restarts at its own first continuation (§6, §10), so it keeps a weight."""
+    traj = hand_traj()
+    traj["cont"][0, 2] = 0.0  # trajectory 2 starts at a terminal state
+    manager = abstract_traj(traj, K, 0.99)
+    assert manager["cont"][0].tolist() == [1.0, 1.0, 0.0]
+    assert manager["weight"][:, 2].tolist() == [0.0, 0.0, 0.0]
+    assert manager["reward_goal"][0, 2].item() == 0.0
+    assert manager["reward_goal"][1, 2].item() > 0.0
+    worker = split_traj(traj, K, 0.99)
+    assert worker["weight"][:, 2].tolist() == [0.0] * (K + 1)
+    assert (worker["weight"][:, N + 2] > 0).all()
