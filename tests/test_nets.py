@@ -252,3 +252,20 @@ def test_point_transposed_conv_equals_the_convolution():
         bigger = torch.randn(2, 32, 3, 3)  # other inputs take the convolution path
         torch.testing.assert_close(layer(bigger),
                                    torch.nn.functional.conv_transpose2d(bigger, layer.weight, layer.bias, stride=2))
+
+
+@pytest.mark.parametrize("norm", ["layer", "none"])
+def test_dense_partial_projections_sum_to_the_dense_of_the_concatenation(norm):
+    """`Dense.partial` (docs/algorithm.md §1.3): a Dense over concat(a, b) is activate(partial(a, bias=True) +
+    partial(b, bias=False)), the bias counted once; without a norm the Linear has a (non-zero here) bias."""
+    torch.manual_seed(0)
+    dense = nets.Dense(7, 6, norm=norm)
+    if dense.linear.bias is not None:
+        with torch.no_grad():
+            dense.linear.bias.copy_(torch.linspace(-1.0, 1.0, 6))
+    a, b = torch.randn(2, 3, 4), torch.randn(2, 3, 3)
+    split = dense.activate(dense.partial(a, 0, 4, bias=True) + dense.partial(b, 4, 7, bias=False))
+    torch.testing.assert_close(split, dense(torch.cat([a, b], -1)))
+    bias = dense.linear.bias if norm == "none" else torch.zeros(6)
+    torch.testing.assert_close(dense.partial(b, 4, 7, bias=True) - dense.partial(b, 4, 7, bias=False),
+                               bias.expand(2, 3, 6))

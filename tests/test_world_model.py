@@ -671,3 +671,26 @@ def test_rssm_sampler_matches_the_categorical_and_passes_straight_through_gradie
     torch.testing.assert_close(grad_st, logit.grad)  # gradient of the probs
     mode = rssm._sample(logit[:1], sample=False)
     assert torch.equal(mode.argmax(-1), logit[0].argmax(-1)[None])
+
+
+def test_rssm_without_norm_counts_each_dense_bias_once():
+    """With `rssm.norm: none` the Dense layers carry biases (docs/algorithm.md §1.1); obs_step's split projections
+    (§1.3, `Dense.partial`) must equal img_in / obs_out applied to the concatenations, each bias added once."""
+    from director.rssm import RSSM
+    torch.manual_seed(0)
+    rssm = RSSM(deter=6, stoch=3, classes=4, units=5, act_dim=2, embed_dim=7, norm="none")
+    with torch.no_grad():
+        for layer in (rssm.img_in.linear, rssm.obs_out.linear):
+            layer.bias.copy_(torch.linspace(-1.0, 1.0, layer.bias.numel()))
+    gen = torch.Generator().manual_seed(1)
+    prev = random_state(rssm, 4, gen)
+    action, embed = torch.randn(4, 2, generator=gen), torch.randn(4, 7, generator=gen)
+    post = rssm.obs_step(prev, action, embed, torch.zeros(4), sample=False)
+    deter = rssm.gru(rssm.img_in(torch.cat([prev["stoch"].reshape(4, -1), action], -1)), prev["deter"])
+    logit = rssm.obs_stats(rssm.obs_out(torch.cat([deter, embed], -1))).reshape(4, 3, 4)
+    torch.testing.assert_close(post["deter"], deter)
+    torch.testing.assert_close(post["logit"], logit)
+    torch.manual_seed(2)
+    observed, _ = rssm.observe(embed[:, None], action[:, None], torch.zeros(4, 1), state=prev)
+    torch.testing.assert_close(observed["deter"][:, 0], deter)
+    torch.testing.assert_close(observed["logit"][:, 0], logit)
