@@ -135,7 +135,7 @@ defaults:
 # inf and NaN. A key may be a regular expression over dotted paths; an exact key wins over a
 # pattern, and the first pattern that matches wins over later ones.
 ranges:
-  seed: '[0, 4294967296)'         # 2**32: what every seeded generator (torch, numpy, the envs) takes
+  seed: '[0, 4294967296)'         # 2**32: a seed that every generator takes (numpy's RandomState the fewest)
   threads: '[0, inf)'            # 0: the default number of threads
   batch_size: '[1, inf)'
   dist.timeout: '(0, inf)'
