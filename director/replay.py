@@ -19,7 +19,9 @@ Disk: with a `directory`, every kept episode is also written once as a compresse
 `<UTC timestamp>-<uuid hex>-<length>.npz`. Evicting an episode from memory does NOT delete
 its file: the folder is the run's full dataset. `load()` refills memory from the newest
 files on restart. Worker k's unfinished episode, as the newest checkpoint saw it, lies in
-`unfinished/worker<k>.npz` until the episode ends (or `load()` ends it).
+`unfinished/worker<k>-<uuid hex>.npz` until the episode ends (or `load()` ends it). The episode keeps
+its uuid in the name of the file it ends in, so a `load()` after a crash between that file's write and
+the removal of the unfinished copy finds the episode written and drops the copy instead of adding it twice.
 
 `sample(B)` returns a batch-major dict `{key: [B, T, ...]}` with T = chunk: the episode is
 chosen uniformly over episodes (not weighted by length), the start index uniformly over
@@ -46,6 +48,8 @@ log = logging.getLogger(__name__)
 
 # `<length>` at the end of an episode file name: `...-<length>.npz`.
 _FILE_LENGTH = re.compile(r"-(\d+)\.npz$")
+# `unfinished/worker<k>-<uuid hex>.npz` (files of older versions lack the uuid: `worker<k>.npz`).
+_UNFINISHED_ID = re.compile(r"^worker\d+-([0-9a-f]{32})\.npz$")
 UNFINISHED = "unfinished"  # the subfolder of the episodes in progress at the newest checkpoint
 
 Signature = dict[str, tuple[tuple[int, ...], np.dtype]]  # key -> (shape of one step, dtype)
@@ -79,6 +83,7 @@ class Replay:
         self._lengths: list[int] = []
         self._signature: Signature | None = None
         self._ongoing: dict[int, list[dict[str, np.ndarray]]] = {}
+        self._ongoing_ids: dict[int, str] = {}  # worker -> uuid hex of its ongoing episode, kept in its file names
         self._last_stamp: datetime.datetime | None = None
         self.steps = 0
         self.dropped_short = 0
@@ -106,21 +111,23 @@ class Replay:
                 raise KeyError(f"replay transition lacks '{flag}'; got keys {sorted(step)}")
         if bool(step["is_first"]) or worker not in self._ongoing:
             self._ongoing[worker] = []  # the ongoing buffer is cleared on is_first
+            self._ongoing_ids[worker] = uuid.uuid4().hex
         buffer = self._ongoing[worker]
         if buffer and buffer[0].keys() != step.keys():
             raise ValueError(f"replay transition of worker {worker} has keys {sorted(step)} but earlier "
                            f"steps of its episode had {sorted(buffer[0])}")
         buffer.append(step)
         if bool(step["is_last"]):
-            self.add_episode(self._take_ongoing(worker), what=f"the episode of worker {worker}")
-            self._forget_unfinished(worker)  # after the whole episode is written: a crash between keeps both
+            episode, episode_id = self._take_ongoing(worker)
+            self._add_episode(episode, f"the episode of worker {worker}", episode_id)
+            self._forget_unfinished(worker)  # after the whole episode is written: see `_end_saved_unfinished`
 
-    def _take_ongoing(self, worker: int) -> dict[str, np.ndarray]:
-        """Worker's ongoing buffer, removed, as one episode of contiguous `[L, ...]` arrays."""
+    def _take_ongoing(self, worker: int) -> tuple[dict[str, np.ndarray], str]:
+        """Worker's ongoing buffer, removed, as one episode of contiguous `[L, ...]` arrays, and its uuid."""
         buffer = self._ongoing.pop(worker)
         episode = _stacked(buffer)
         buffer.clear()  # drop the per-step copies before the episode is kept
-        return episode
+        return episode, self._ongoing_ids.pop(worker)
 
     def end_unfinished(self) -> int:
         """Inserts every worker's unfinished episode as if it ended at its newest step; returns the steps kept.
@@ -132,16 +139,16 @@ class Replay:
         """
         kept = 0
         for worker in sorted(self._ongoing):
-            episode = self._take_ongoing(worker)
+            episode, episode_id = self._take_ongoing(worker)
             episode["is_last"][-1] = True
-            if self.add_episode(episode, what=f"the unfinished episode of worker {worker}"):
+            if self._add_episode(episode, f"the unfinished episode of worker {worker}", episode_id):
                 kept += len(episode["is_last"])
             self._forget_unfinished(worker)
         return kept
 
     def save_unfinished(self) -> int:
-        """Writes every worker's unfinished episode as it stands to `unfinished/worker<k>.npz` (replacing the
-        one an earlier checkpoint wrote); returns the steps written. Without a `directory`: nothing.
+        """Writes every worker's unfinished episode as it stands to `unfinished/worker<k>-<uuid>.npz` (replacing
+        the one an earlier checkpoint wrote); returns the steps written. Without a `directory`: nothing.
 
         The episodes stay in progress here; only a `load()` after a crash ends them. One shorter than the chunk
         is not written (it could not be kept), and its worker's older file, if any, is removed.
@@ -153,27 +160,36 @@ class Replay:
             if len(buffer) < self.chunk:
                 self._forget_unfinished(worker)
                 continue
-            atomic_write_bytes(self._unfinished_path(worker), _compressed(_stacked(buffer)))
+            path = self.directory / UNFINISHED / f"worker{worker}-{self._ongoing_ids[worker]}.npz"
+            atomic_write_bytes(path, _compressed(_stacked(buffer)))
+            self._forget_unfinished(worker, keep=path)  # an older version's `worker<k>.npz`, if any
             written += len(buffer)
         return written
 
-    def _unfinished_path(self, worker: int) -> pathlib.Path:
-        return self.directory / UNFINISHED / f"worker{worker}.npz"
-
-    def _forget_unfinished(self, worker: int) -> None:
-        if self.directory is not None:
-            self._unfinished_path(worker).unlink(missing_ok=True)
+    def _forget_unfinished(self, worker: int, keep: pathlib.Path | None = None) -> None:
+        """Removes worker's files in `unfinished/` (but `keep`)."""
+        if self.directory is None:
+            return
+        for path in (self.directory / UNFINISHED).glob(f"worker{worker}[.-]*npz"):
+            if path != keep:
+                path.unlink(missing_ok=True)
 
     def _end_saved_unfinished(self) -> None:
         """Ends the unfinished episodes a checkpoint wrote before the run died (`save_unfinished`): each becomes
         an episode file ended at its newest step, newer than every other, as `end_unfinished` would have
         written it, even when it is shorter than this replay's chunk (as other short files, it stays for a run
         with a smaller chunk); then its `unfinished/` file is removed. An unreadable one is skipped with a
-        warning."""
+        warning. One whose episode ended in a file of its own (the run died between writing that file and
+        removing this one: the file bears the episode's uuid) is only removed."""
         folder = self.directory / UNFINISHED
         if not folder.is_dir():
             return
         for path in sorted(folder.glob("worker*.npz")):
+            match = _UNFINISHED_ID.match(path.name)
+            episode_id = match.group(1) if match else uuid.uuid4().hex
+            if match and any(self.directory.glob(f"*-{episode_id}-*.npz")):
+                path.unlink()
+                continue
             try:
                 with np.load(path, allow_pickle=False) as file:
                     episode = {key: file[key] for key in file.files}
@@ -189,13 +205,17 @@ class Replay:
             if nonfinite_keys(episode):
                 self.nonfinite_dropped += 1
             else:  # load() below checks it as any other file, and leaves one shorter than the chunk on the disk
-                self._write(episode, length)
+                self._write(episode, length, episode_id)
                 self.recovered_steps += length if length >= self.chunk else 0
             path.unlink()
 
     def add_episode(self, episode: dict[str, np.ndarray], what: str = "an episode") -> bool:
         """Inserts a complete episode of `[L, ...]` arrays; drops it if L < chunk or a value is not finite.
         Returns whether it was kept."""
+        return self._add_episode(episode, what, uuid.uuid4().hex)
+
+    def _add_episode(self, episode: dict[str, np.ndarray], what: str, episode_id: str) -> bool:
+        """`add_episode`, its file named with `episode_id` (a uuid hex)."""
         episode = {key: _stored_value(value, copy=False) for key, value in episode.items()
                    if not key.startswith("log_")}
         length = _episode_length(episode)
@@ -212,7 +232,7 @@ class Replay:
             return False
         self._check_signature(episode, "episode")
         if self.directory is not None:
-            self._write(episode, length)
+            self._write(episode, length, episode_id)
         self._insert(episode, length)
         return True
 
@@ -272,8 +292,8 @@ class Replay:
 
     # ------------------------------------------------------------------ disk
 
-    def _write(self, episode: dict[str, np.ndarray], length: int) -> None:
-        name = f"{self._timestamp()}-{uuid.uuid4().hex}-{length}.npz"
+    def _write(self, episode: dict[str, np.ndarray], length: int, episode_id: str) -> None:
+        name = f"{self._timestamp()}-{episode_id}-{length}.npz"
         atomic_write_bytes(self.directory / name, _compressed(episode))
 
     def _timestamp(self) -> str:

@@ -1,6 +1,7 @@
 """Tests for director/replay.py (docs/algorithm.md §9.1)."""
 
 import io
+import pathlib
 import warnings
 
 import numpy as np
@@ -135,10 +136,10 @@ def test_unfinished_episodes_saved_at_a_checkpoint_are_ended_by_the_next_load(tm
     assert replay.save_unfinished() == 9 + 20
     assert replay.episodes == 0  # still in progress here
     unfinished = tmp_path / "unfinished"
-    assert sorted(p.name for p in unfinished.iterdir()) == ["worker0.npz", "worker1.npz"]
+    assert [p.name.split("-")[0] for p in sorted(unfinished.iterdir())] == ["worker0", "worker1"]
     for step in list(transitions(second))[20:]:  # worker 1's episode ends: its unfinished copy goes
         replay.add(step, worker=1)
-    assert sorted(p.name for p in unfinished.iterdir()) == ["worker0.npz"]
+    assert [p.name.split("-")[0] for p in unfinished.iterdir()] == ["worker0"]
 
     # The run dies here; the next load ends worker 0's episode at its newest saved step, as the newest episode.
     reloaded = Replay(tmp_path, capacity=10_000, chunk=4)
@@ -155,6 +156,50 @@ def test_unfinished_episodes_saved_at_a_checkpoint_are_ended_by_the_next_load(tm
     replay.end_unfinished()
     assert not list(unfinished.iterdir())
     assert Replay(None, capacity=100, chunk=4).save_unfinished() == 0  # no directory: nothing written
+
+
+def test_a_crash_between_an_episode_file_and_the_removal_of_its_unfinished_copy_keeps_the_episode_once(
+        tmp_path, monkeypatch):
+    episode = make_episode(12, tag=1)
+    replay = Replay(tmp_path, capacity=100, chunk=4)
+    steps = list(transitions(episode))
+    for step in steps[:7]:
+        replay.add(step, worker=3)
+    replay.save_unfinished()  # a checkpoint sees 7 steps
+    (copy,) = (tmp_path / "unfinished").iterdir()
+    # The episode ends and its file is written, but the run dies before the unfinished copy is removed.
+    monkeypatch.setattr(replay, "_forget_unfinished", lambda worker: None)
+    for step in steps[7:]:
+        replay.add(step, worker=3)
+    assert copy.exists() and copy.name[len("worker3-"):-len(".npz")] in next(tmp_path.glob("*.npz")).name
+
+    reloaded = Replay(tmp_path, capacity=100, chunk=4)
+    assert reloaded.load() == (1, 12) and reloaded.recovered_steps == 0  # not 2 episodes and 19 steps
+    np.testing.assert_array_equal(reloaded._episodes[0]["reward"], episode["reward"])
+    assert not copy.exists() and len(list(tmp_path.glob("*.npz"))) == 1
+
+
+def test_an_unfinished_episode_ended_by_a_load_that_died_before_removing_it_is_ended_once(tmp_path, monkeypatch):
+    replay = Replay(tmp_path, capacity=100, chunk=4)
+    for step in list(transitions(make_episode(12, tag=1)))[:7]:
+        replay.add(step, worker=0)
+    replay.save_unfinished()
+    dying = Replay(tmp_path, capacity=100, chunk=4)
+    real_unlink = pathlib.Path.unlink
+    monkeypatch.setattr(pathlib.Path, "unlink", lambda path, missing_ok=False: None)
+    dying.load()  # writes the ended episode, dies before its unfinished copy goes
+    monkeypatch.setattr(pathlib.Path, "unlink", real_unlink)
+    assert len(list((tmp_path / "unfinished").iterdir())) == 1
+    reloaded = Replay(tmp_path, capacity=100, chunk=4)
+    assert reloaded.load() == (1, 7) and len(list(tmp_path.glob("*.npz"))) == 1
+
+
+def test_an_unfinished_file_of_an_older_version_without_a_uuid_is_still_ended(tmp_path):
+    (tmp_path / "unfinished").mkdir()
+    np.savez(tmp_path / "unfinished" / "worker0.npz", **make_episode(6, tag=2))
+    reader = Replay(tmp_path, capacity=100, chunk=4)
+    assert reader.load() == (1, 6) and reader.recovered_steps == 6
+    assert not list((tmp_path / "unfinished").iterdir())
 
 
 def test_a_damaged_unfinished_episode_is_skipped_with_a_warning(tmp_path):
