@@ -6,13 +6,14 @@ import pathlib
 import imageio.v3 as iio
 import numpy as np
 import pytest
+from matplotlib.figure import Figure
 
 from director import cli
 from director import config as cfg
 from director.aggregate import binned_iqm_ci, iqm, iqm_interval
 from director.goal_strips import episode_goal_strip, goal_strip
 from director.logger import write_mp4
-from director.viz import Run, group_labels, group_runs, methods
+from director.viz import Run, draw_band, draw_groups, group_labels, group_runs, methods, normalized, plot_curves
 
 
 def test_binned_iqm_and_bootstrap_interval_against_hand_computation():
@@ -282,3 +283,39 @@ def test_viz_help_explains_the_aggregates(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "interquartile mean (IQM, the mean of the middle half) over the seeds" in text
     assert "--normalize TASK=LOW:HIGH|FILE" in text and "stratified bootstrap band" in text
+
+
+def test_normalised_values_are_value_minus_low_over_high_minus_low(tmp_path):
+    one = Run(tmp_path / "a", {"task": "t"}, [{"step": 100, "s": 10.0}, {"step": 200, "s": 25.0}])
+    steps, values = normalized([one], "s", {"t": (10.0, 30.0)})[id(one)]
+    np.testing.assert_array_equal(steps, [100, 200])
+    np.testing.assert_allclose(values, [0, 0.75])  # (10 - 10) / 20 and (25 - 10) / 20
+
+
+def test_a_seed_band_drops_empty_bins_and_is_a_line_where_one_seed_has_a_value():
+    # 4 bins of 0-40 (edges 0, 10, 20, 30, 40): bin 0 holds 1 and 3, bin 1 only a's 2, bin 2 nothing,
+    # bin 3 a's mean(4, 6) = 5 and b's 8. Two values, nothing cut: the 95% interval spans them.
+    a = (np.array([0.0, 15, 30, 40]), np.array([1.0, 2, 4, 6]))
+    b = (np.array([0.0, 40]), np.array([3.0, 8]))
+    centres, middle, low, high = draw_band(Figure().add_subplot(), [a, b], 4, "C0", "x")
+    np.testing.assert_allclose(centres, [5, 15, 35])
+    np.testing.assert_allclose(middle, [2, 2, 6.5])
+    np.testing.assert_allclose(low, [1, 2, 5])
+    np.testing.assert_allclose(high, [3, 2, 8])
+    seeds = [run("a0", 0), run("a1", 1)]  # one group of two seeds, drawn with --bins 4
+    axes = Figure().add_subplot()
+    draw_groups(axes, seeds, {id(seeds[0]): a, id(seeds[1]): b}, 4, {}, [])
+    np.testing.assert_allclose(axes.lines[0].get_xdata(), [5, 15, 35])
+
+
+def test_the_aggregate_over_tasks_resamples_the_runs_within_each_task(tmp_path, capsys):
+    def one(task, seed, score):
+        return Run(tmp_path / f"{task}{seed}", {"task": task, "agent": "dreamer", "seed": seed},
+                   [{"step": 100, "score": score}])
+    runs = [one("x", 0, 10.0), one("x", 1, 11.0), one("y", 0, 30.0)]
+    plot_curves(runs, "score", tmp_path / "score.png", bins=1, normalize={"x": (10.0, 20.0), "y": (0.0, 30.0)})
+    # Normalised 0 and 0.1 on x, 1 on y: the pooled IQM (3 values, nothing cut) is 1.1 / 3. Every replicate
+    # keeps y's one run: {0, 0, 1}, {0, 0.1, 1} or {0.1, 0.1, 1}, so the interval runs from 1/3 to 1.2/3 = 0.4.
+    # Resampling the pooled runs would also draw replicates without the 1.
+    assert "agent=dreamer (2 tasks, 3 runs) near step 50: IQM 0.367, 95% interval [0.333, 0.4]" in \
+        capsys.readouterr().out
