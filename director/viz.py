@@ -198,6 +198,8 @@ def parse_normalize(specs: list[str]) -> dict[str, tuple[float, float]]:
                 raise NormalizeError(f"--normalize {spec}: {error} (it maps each task to [LOW, HIGH])") from None
         for task, bounds in items.items():
             try:
+                if not isinstance(bounds, (list, tuple)):  # a string "10" would give the numbers 1 and 0
+                    raise TypeError
                 low, high = (float(b) for b in bounds)
             except (TypeError, ValueError):
                 raise NormalizeError(f"--normalize: {task} needs two numbers LOW:HIGH, not {bounds!r}") from None

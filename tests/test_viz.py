@@ -276,6 +276,19 @@ def test_normalize_items_are_checked():
             parse_normalize([spec])
 
 
+def test_a_normalize_file_must_map_each_task_to_a_list_of_two_numbers(tmp_path):
+    from director.viz import NormalizeError, parse_normalize
+    good = tmp_path / "good.yaml"
+    good.write_text("pinpad_three: [0, 30]\n")
+    assert parse_normalize([str(good)]) == {"pinpad_three": (0.0, 30.0)}
+    for text, message in (('a: "10"\n', "two numbers"), ("a: 10\n", "two numbers"), ("a: [1, 2, 3]\n", "two numbers"),
+                          ("- [0, 1]\n", "maps each task")):
+        path = tmp_path / "ranges.yaml"
+        path.write_text(text)
+        with pytest.raises(NormalizeError, match=message):
+            parse_normalize([str(path)])
+
+
 def test_viz_help_explains_the_aggregates(capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.main(["viz", "--help"])
